@@ -103,7 +103,7 @@ class Cycle:
         if sample_time_s <= 0:
             raise InputError(f"{name}: sample time must be positive")
         t_rel = t - t[0]
-        n = int(math.floor(t_rel[-1] / sample_time_s + 1e-9)) + 1
+        n = math.floor(t_rel[-1] / sample_time_s + 1e-9) + 1
         grid = np.arange(n) * sample_time_s
         if n == len(t) and np.allclose(grid, t_rel, rtol=0.0, atol=1e-9):
             v_u, g_u = v.copy(), g.copy()
@@ -158,9 +158,7 @@ class Cycle:
         values = np.empty((len(data), len(columns)))
         for k, (row_no, cells) in enumerate(data):
             if len(cells) != len(columns):
-                raise InputError(
-                    f"{label}: row {row_no}: {len(cells)} cells, expected {len(columns)}"
-                )
+                raise InputError(f"{label}: row {row_no}: {len(cells)} cells, expected {len(columns)}")
             for j, cell in enumerate(cells):
                 try:
                     x = float(cell)
@@ -169,7 +167,9 @@ class Cycle:
                         f"{label}: row {row_no}, column {columns[j]!r}: not a number: {cell.strip()!r}"
                     ) from None
                 if not math.isfinite(x):
-                    raise InputError(f"{label}: row {row_no}, column {columns[j]!r}: not finite: {cell.strip()!r}")
+                    raise InputError(
+                        f"{label}: row {row_no}, column {columns[j]!r}: not finite: {cell.strip()!r}"
+                    )
                 values[k, j] = x
         row_numbers = np.array([r for r, _ in data])
         speed_col = speed_cols[0]

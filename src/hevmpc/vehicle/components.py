@@ -17,9 +17,10 @@ The plant evaluates these tables by linear interpolation. Choices the sources le
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from hevmpc.vehicle.params import Battery, Engine, Motor
 
@@ -29,7 +30,9 @@ UG_TO_G = 1e-6
 FloatArray = NDArray[np.float64]
 
 
-def bilinear(x_grid: FloatArray, y_grid: FloatArray, table: FloatArray, x: ArrayLike, y: ArrayLike) -> FloatArray:
+def bilinear(
+    x_grid: FloatArray, y_grid: FloatArray, table: FloatArray, x: Any, y: Any
+) -> FloatArray:
     """Bilinear interpolation of ``table[i, j]`` at (x, y), held at the grid's edges."""
     xa = np.clip(np.asarray(x, dtype=float), x_grid[0], x_grid[-1])
     ya = np.clip(np.asarray(y, dtype=float), y_grid[0], y_grid[-1])
@@ -73,18 +76,18 @@ class EngineMap:
             source_fuel_rate_gps=rate,
         )
 
-    def fuel_rate(self, torque_nm: ArrayLike, speed_radps: ArrayLike) -> FloatArray:
+    def fuel_rate(self, torque_nm: Any, speed_radps: Any) -> FloatArray:
         return bilinear(self.torque_nm, self.speed_radps, self.fuel_rate_gps, torque_nm, speed_radps)
 
-    def max_torque(self, speed_radps: ArrayLike) -> FloatArray:
+    def max_torque(self, speed_radps: Any) -> FloatArray:
         return np.interp(speed_radps, self.speed_radps, self.max_torque_at_speed_nm)
 
-    def rows_at(self, speed_radps: ArrayLike) -> FloatArray:
+    def rows_at(self, speed_radps: Any) -> FloatArray:
         """Fuel rate over the torque grid at each given speed: shape (len(speed), n_torque)."""
         s = np.atleast_1d(np.asarray(speed_radps, dtype=float))
         return np.stack([np.interp(s, self.speed_radps, row) for row in self.fuel_rate_gps], axis=1)
 
-    def best_efficiency_torque(self, speed_radps: ArrayLike) -> FloatArray:
+    def best_efficiency_torque(self, speed_radps: Any) -> FloatArray:
         """Torque of least specific fuel use at each speed (on the map's torque rows)."""
         bsfc = self.source_fuel_rate_gps / (self.source_torque_nm[:, None] * self.speed_radps[None, :])
         best = self.source_torque_nm[np.argmin(bsfc, axis=0)]
@@ -119,22 +122,20 @@ class MotorMap:
             max_generator_torque_at_speed_nm=np.asarray(p.max_generator_torque_nm, dtype=float),
         )
 
-    def power(self, torque_nm: ArrayLike, speed_radps: ArrayLike) -> FloatArray:
+    def power(self, torque_nm: Any, speed_radps: Any) -> FloatArray:
         return bilinear(self.speed_radps, self.torque_nm, self.battery_power_w, speed_radps, torque_nm)
 
-    def max_motor_torque(self, speed_radps: ArrayLike) -> FloatArray:
+    def max_motor_torque(self, speed_radps: Any) -> FloatArray:
         return np.interp(speed_radps, self.speed_radps, self.max_motor_torque_at_speed_nm)
 
-    def max_generator_torque(self, speed_radps: ArrayLike) -> FloatArray:
+    def max_generator_torque(self, speed_radps: Any) -> FloatArray:
         """Magnitude of the generating torque limit."""
         return np.interp(speed_radps, self.speed_radps, self.max_generator_torque_at_speed_nm)
 
-    def rows_at(self, speed_radps: ArrayLike) -> FloatArray:
+    def rows_at(self, speed_radps: Any) -> FloatArray:
         """Battery power over the torque grid at each given speed: shape (len(speed), n_torque)."""
         s = np.atleast_1d(np.asarray(speed_radps, dtype=float))
-        return np.stack(
-            [np.interp(s, self.speed_radps, col) for col in self.battery_power_w.T], axis=1
-        )
+        return np.stack([np.interp(s, self.speed_radps, col) for col in self.battery_power_w.T], axis=1)
 
 
 @dataclass(frozen=True)
@@ -161,10 +162,10 @@ class BatteryTables:
             soc_upper=p.soc_upper,
         )
 
-    def voc(self, soc: ArrayLike) -> FloatArray:
+    def voc(self, soc: Any) -> FloatArray:
         return np.interp(soc, self.soc, self.voc_v)
 
-    def resistance(self, soc: ArrayLike, power_w: ArrayLike) -> FloatArray:
+    def resistance(self, soc: Any, power_w: Any) -> FloatArray:
         """Discharge resistance for positive power, charge resistance otherwise."""
         return np.where(
             np.asarray(power_w) > 0,

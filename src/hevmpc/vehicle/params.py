@@ -8,6 +8,7 @@ that names the key.
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -25,7 +26,7 @@ class _Frozen(BaseModel):
 
 
 def _increasing(name: str, values: list[float]) -> None:
-    if any(b <= a for a, b in zip(values, values[1:], strict=False)):
+    if any(b <= a for a, b in itertools.pairwise(values)):
         raise ValueError(f"{name} must be strictly increasing")
 
 

@@ -1,0 +1,188 @@
+"""The one entry point: ``hevmpc``. Exit 0 done, 2 bad input (one ``error:`` line), 1 internal."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from hevmpc import __version__
+from hevmpc.errors import InputError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Optimal energy management of a parallel hybrid electric vehicle.",
+    pretty_exceptions_enable=False,
+)
+cycles_app = typer.Typer(no_args_is_help=True, help="Built-in drive cycles.")
+vehicle_app = typer.Typer(no_args_is_help=True, help="The vehicle model.")
+app.add_typer(cycles_app, name="cycles")
+app.add_typer(vehicle_app, name="vehicle")
+
+OutOption = Annotated[Path, typer.Option("--out", help="Output folder (written whole or not at all).")]
+ForceOption = Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")]
+VehicleOption = Annotated[
+    Path | None, typer.Option("--vehicle", help="Vehicle parameter file (TOML); default vehicle if absent.")
+]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"hevmpc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = False,
+) -> None:
+    """hevmpc: DP, rule, ECMS, NMPC and DNN-MPC on one vehicle model."""
+
+
+@cycles_app.command("list")
+def cycles_list(
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    route: Annotated[
+        bool, typer.Option("--route/--no-route", help="Include the default route's built-in drives.")
+    ] = True,
+) -> None:
+    """List the built-in cycles with duration, distance and source."""
+    from hevmpc.cycles.registry import list_cycles
+
+    rows = list_cycles(include_route_drives=route)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    typer.echo(f"{'name':<22} {'duration_s':>10} {'distance_km':>11}  source")
+    for r in rows:
+        typer.echo(f"{r['name']!s:<22} {r['duration_s']:>10.0f} {r['distance_km']:>11.3f}  {r['source']}")
+
+
+@cycles_app.command("export")
+def cycles_export(
+    name: Annotated[str, typer.Argument(help="Built-in cycle name.")],
+    out: Annotated[Path, typer.Option("--out", help="CSV file to write.")],
+    force: ForceOption = False,
+) -> None:
+    """Write a built-in cycle as a cycle CSV."""
+    from hevmpc.cycles.registry import resolve_cycle
+
+    cycle = resolve_cycle(name)
+    if out.exists() and not force:
+        raise InputError(f"{out}: exists (use --force to replace it)")
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(cycle.to_csv_text())
+    tmp.replace(out)
+
+
+@vehicle_app.command("fit")
+def vehicle_fit(
+    vehicle: VehicleOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
+) -> None:
+    """Fit the control-oriented polynomials (paper Eq. 2) to the maps and report their quality."""
+    from hevmpc.vehicle.params import load_vehicle
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    model = Vehicle(load_vehicle(vehicle)).control_model
+    report = model.report()
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    names = {
+        "fuel_rate_gps": ("fuel rate a0..a5", report["fuel_rate_gps"]["coefficients_a0_a5"]),
+        "battery_power_w": ("battery power b0..b5", report["battery_power_w"]["coefficients_b0_b5"]),
+    }
+    for key, (label, coefficients) in names.items():
+        typer.echo(f"{label}: " + ", ".join(f"{c:.5g}" for c in coefficients))
+    typer.echo(f"{'fit':<30} {'R2':>8} {'RMSE':>10} {'max err':>10} unit")
+    for key, q in report["quality"].items():
+        typer.echo(f"{key:<30} {q['r2']:>8.4f} {q['rmse']:>10.4g} {q['max_abs_error']:>10.4g} {q['unit']}")
+
+
+@app.command()
+def simulate(
+    cycle: Annotated[str, typer.Option("--cycle", help="Built-in cycle name or cycle CSV file.")],
+    strategy: Annotated[str, typer.Option("--strategy", help="rule, ecms, nmpc, dnn or dp.")],
+    out: OutOption,
+    policy: Annotated[Path | None, typer.Option("--policy", help="Trained policy folder (dnn).")] = None,
+    lambda_file: Annotated[
+        Path | None, typer.Option("--lambda", help="lambda.json for the NMPC's equivalence factor.")
+    ] = None,
+    soc0: Annotated[float | None, typer.Option("--soc0", help="Initial SOC (default SOC_ref).")] = None,
+    vehicle: VehicleOption = None,
+    horizon: Annotated[int, typer.Option("--horizon", help="Preview / prediction horizon N.")] = 10,
+    force: ForceOption = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
+) -> None:
+    """Simulate one strategy on one cycle; write trace.csv and summary.json."""
+    from hevmpc.cycles.registry import resolve_cycle
+    from hevmpc.outputs import atomic_output_dir, check_output_dir
+    from hevmpc.policies import make_policy
+    from hevmpc.sim.simulator import simulate as run
+    from hevmpc.vehicle.params import load_vehicle
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    check_output_dir(out, force=force)
+    veh = Vehicle(load_vehicle(vehicle)) if vehicle else Vehicle.default()
+    drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
+    options: dict[str, object] = {}
+    if policy is not None:
+        options["policy_dir"] = policy
+    if lambda_file is not None:
+        options["lambda_file"] = lambda_file
+    if strategy in {"nmpc", "dnn"}:
+        options["horizon"] = horizon
+    if strategy == "dp":
+        options["cycle"] = drive
+        if soc0 is not None:
+            options["soc0"] = soc0
+    pol = make_policy(strategy, veh, **options)
+    trajectory = run(drive, pol, soc0=soc0, horizon=horizon)
+    with atomic_output_dir(out, force=force) as tmp:
+        trajectory.save(tmp)
+    if not quiet:
+        s = trajectory.summary()
+        typer.echo(format_summary(trajectory.summary()) + f" -> {out}")
+
+
+def format_summary(s: dict) -> str:
+    """One line for a simulation summary."""
+    return (
+        f"{s['strategy']} on {s['cycle']}: {s['fuel_kg']:.4f} kg fuel "
+        f"({s['fuel_l_per_100km']:.2f} L/100 km), SOC {s['soc_initial']:.3f} -> {s['soc_final']:.3f}, "
+        f"SOC-corrected {s['fuel_kg_soc_corrected']:.4f} kg, cost {s['cost_usd']:.3f} US$, "
+        f"decision median {s['compute_us']['median']:.1f} us, "
+        f"violations {s['constraint_violations']}, fallbacks {s['fallbacks']}"
+    )
+
+
+def _register_optional_commands() -> None:
+    """Commands whose modules pull in heavy dependencies are added here."""
+    try:
+        from hevmpc.cycles.route import route_app
+    except ImportError:  # pragma: no cover - the route module ships with the package
+        return
+    app.add_typer(route_app, name="route", help="Repeated-route drives with the SUMO traffic simulator.")
+
+
+_register_optional_commands()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the CLI; bad input exits 2 with one ``error:`` line, faults exit 1 with a traceback."""
+    try:
+        app(args=argv, standalone_mode=True)
+    except InputError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

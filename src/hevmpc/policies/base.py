@@ -1,0 +1,78 @@
+"""One interface for every strategy: an observation in, a torque split out.
+
+A policy is built once for a vehicle, ``reset`` before each drive (it may carry state within a
+drive, never across a reset) and asked ``decide(obs)`` once per step by the one simulator in
+``hevmpc.sim``. The observation carries the battery SOC, the step's speed, acceleration, demanded
+shaft torque and shaft speed, and a perfect preview of the next N steps (the paper's assumption),
+padded with standstill after the end of the cycle.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hevmpc.vehicle.vehicle import Vehicle
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Preview:
+    """Steps k .. k+N-1 of the drive, as read-only views into the prepared drive."""
+
+    accel_mps2: FloatArray
+    speed_mps: FloatArray
+    demand_torque_nm: FloatArray
+    motor_speed_radps: FloatArray
+    engine_speed_radps: FloatArray
+    motor_max_generator_torque_nm: FloatArray
+    engine_max_torque_nm: FloatArray
+    motor_max_torque_nm: FloatArray
+    moving: NDArray[np.bool_]
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    step: int
+    soc: float
+    speed_mps: float
+    accel_mps2: float
+    demand_torque_nm: float
+    motor_speed_radps: float
+    engine_speed_radps: float
+    engine_max_torque_nm: float
+    motor_max_torque_nm: float
+    moving: bool
+    preview: Preview
+    """Perfect preview of steps k .. k+N-1 (element 0 is this step)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    u: float
+    fallback: bool = False
+    """True when the strategy could not decide as designed (solver failure, input out of range)."""
+
+
+class Policy(ABC):
+    """A torque-split strategy. Subclasses set ``name`` and implement ``decide``."""
+
+    name: str = "policy"
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        self.vehicle = vehicle
+
+    def reset(self) -> None:  # noqa: B027 - stateless policies need nothing here
+        """Forget everything from a previous drive."""
+
+    @abstractmethod
+    def decide(self, obs: Observation) -> Decision:
+        """The split u in [0, 1] for this step."""
+
+    def describe(self) -> dict[str, object]:
+        """Settings that identify this policy in a summary."""
+        return {}

@@ -1,0 +1,59 @@
+"""Rule-based strategy in the style of Autonomie's parallel-HEV controller.
+
+Per step, for positive demand while moving:
+
+1. Electric drive: below ``ev_speed_max_kph`` and a demand threshold, the motor takes all the
+   torque (u = 0; the engine keeps running unloaded, as the paper's B = 1 requires). The
+   threshold is ``ev_torque_max_nm`` at SOC_ref and scales linearly with the charge above
+   ``ev_soc_min`` (zero there, twice as large at 2 SOC_ref - ev_soc_min), which is what
+   keeps the rule charge-sustaining: surplus regenerated charge widens electric drive.
+2. Assist: the engine is held at a target torque, its best-BSFC torque at the shaft speed raised
+   as SOC falls below SOC_ref (``soc_gain``); the motor supplies the demand above the target
+   while SOC is above ``assist_soc_min``.
+3. Otherwise the engine supplies everything (u = 1).
+
+Braking and standstill need no decision (the plant regenerates); the rule returns u = 1 there.
+Thresholds live in ``default_strategies.toml``.
+"""
+
+from __future__ import annotations
+
+from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.settings import RuleSettings, default_settings
+from hevmpc.vehicle.plant import interp1
+from hevmpc.vehicle.vehicle import KPH_TO_MPS, Vehicle
+
+_ENGINE_ONLY = Decision(1.0)
+
+
+class RulePolicy(Policy):
+    name = "rule"
+
+    def __init__(self, vehicle: Vehicle, settings: RuleSettings | None = None) -> None:
+        super().__init__(vehicle)
+        self.settings = settings or default_settings().rule
+        engine = vehicle.engine
+        self._speed_grid = engine.speed_radps.tolist()
+        self._best_torque = engine.best_efficiency_torque(engine.speed_radps).tolist()
+        self._soc_ref = vehicle.params.battery.soc_reference
+        self._ev_speed_mps = self.settings.ev_speed_max_kph * KPH_TO_MPS
+
+    def decide(self, obs: Observation) -> Decision:
+        td = obs.demand_torque_nm
+        if not obs.moving or td <= 0:
+            return _ENGINE_ONLY
+        s = self.settings
+        soc = obs.soc
+        ev_torque = s.ev_torque_max_nm * (soc - s.ev_soc_min) / (self._soc_ref - s.ev_soc_min)
+        if obs.speed_mps < self._ev_speed_mps and td < ev_torque:
+            return Decision(0.0)
+        if soc <= s.assist_soc_min:
+            return _ENGINE_ONLY
+        target = interp1(obs.engine_speed_radps, self._speed_grid, self._best_torque)
+        target *= 1.0 + s.soc_gain * (self._soc_ref - soc)
+        if td <= target:
+            return _ENGINE_ONLY
+        return Decision(max(0.0, target / td))
+
+    def describe(self) -> dict[str, object]:
+        return {"name": self.name, **self.settings.model_dump()}

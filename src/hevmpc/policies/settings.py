@@ -1,0 +1,70 @@
+"""Typed, validated strategy settings read from ``default_strategies.toml``."""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from hevmpc.errors import InputError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RuleSettings(_Frozen):
+    ev_speed_max_kph: float
+    """Electric drive (engine at zero torque) below this speed..."""
+    ev_torque_max_nm: float
+    """...and below this shaft torque demand..."""
+    ev_soc_min: float
+    """...while SOC is above this."""
+    assist_soc_min: float
+    """No motor assist at or below this SOC."""
+    soc_gain: float
+    """Relative rise of the engine's target torque per unit SOC below SOC_ref."""
+
+
+class EcmsSettings(_Frozen):
+    equivalence_factor: float
+    """s0: dimensionless weight of electrical energy against fuel energy."""
+    soc_feedback_gain: float
+    """kp in s = s0 + kp (SOC_ref - SOC)."""
+    reference_cycle: str
+    """Cycle on which s0 was tuned to be charge-sustaining."""
+    split_grid_points: int
+    """Number of candidate splits on [0, 1]."""
+    model: Literal["maps", "polynomial"]
+    """Which model the strategy minimises on: the component maps or the control-oriented fit."""
+
+
+class StrategySettings(_Frozen):
+    rule: RuleSettings
+    ecms: EcmsSettings
+
+
+def _load(text: str, source: str) -> StrategySettings:
+    try:
+        return StrategySettings.model_validate(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(f"{source}: {where}: {msg}") from None
+
+
+@functools.cache
+def default_settings() -> StrategySettings:
+    text = resources.files("hevmpc.policies").joinpath("default_strategies.toml").read_text()
+    return _load(text, "default_strategies.toml")
+
+
+def load_settings(path: str | Path) -> StrategySettings:
+    return _load(Path(path).read_text(), str(path))

@@ -1,0 +1,141 @@
+"""The one closed-loop simulator: every strategy runs through ``simulate``.
+
+Each step: build the observation (SOC, the step's demand, and a perfect preview of the next
+``horizon`` steps), time the strategy's decision with ``perf_counter_ns``, step the plant, record.
+The preview past the end of the cycle is padded with standstill, which is what follows a cycle.
+"""
+
+from __future__ import annotations
+
+from time import perf_counter_ns
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.errors import InputError
+from hevmpc.policies.base import Observation, Policy, Preview
+from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
+from hevmpc.vehicle.plant import Plant
+from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
+
+DEFAULT_HORIZON = 10
+_PREVIEW_FIELDS = (
+    "accel_mps2",
+    "speed_mps",
+    "demand_torque_nm",
+    "motor_speed_radps",
+    "engine_speed_radps",
+    "motor_max_generator_torque_nm",
+    "engine_max_torque_nm",
+    "motor_max_torque_nm",
+    "moving",
+)
+
+
+def preview_windows(demand: DriveDemand, horizon: int) -> dict[str, np.ndarray]:
+    """For each preview field, an (n_steps, horizon) read-only view: row k is steps k..k+N-1."""
+    windows = {}
+    for name in _PREVIEW_FIELDS:
+        values = getattr(demand, name)
+        padded = np.concatenate([values, np.zeros(horizon - 1, dtype=values.dtype)])
+        windows[name] = sliding_window_view(padded, horizon)
+    return windows
+
+
+def simulate(
+    cycle: Cycle,
+    policy: Policy,
+    *,
+    soc0: float | None = None,
+    horizon: int = DEFAULT_HORIZON,
+    vehicle: Vehicle | None = None,
+) -> Trajectory:
+    vehicle = vehicle or policy.vehicle
+    battery = vehicle.params.battery
+    soc = battery.soc_reference if soc0 is None else float(soc0)
+    if not battery.soc_lower <= soc <= battery.soc_upper:
+        raise InputError(f"--soc0 {soc}: outside the SOC bounds [{battery.soc_lower}, {battery.soc_upper}]")
+    if horizon < 1:
+        raise InputError(f"--horizon {horizon}: must be at least 1")
+    demand = vehicle.demand(cycle)
+    plant = Plant(vehicle)
+    drive = plant.prepare(demand)
+    windows = preview_windows(demand, horizon)
+    w = [windows[name] for name in _PREVIEW_FIELDS]
+    speed = demand.speed_mps.tolist()
+    accel = demand.accel_mps2.tolist()
+    te_max = demand.engine_max_torque_nm.tolist()
+    tm_max = demand.motor_max_torque_nm.tolist()
+
+    n = demand.n_steps
+    rows: list[tuple] = []
+    policy.reset()
+    for k in range(n):
+        obs = Observation(
+            k,
+            soc,
+            speed[k],
+            accel[k],
+            drive.td[k],
+            drive.wm[k],
+            drive.we[k],
+            te_max[k],
+            tm_max[k],
+            drive.moving[k],
+            Preview(w[0][k], w[1][k], w[2][k], w[3][k], w[4][k], w[5][k], w[6][k], w[7][k], w[8][k]),
+        )
+        t0 = perf_counter_ns()
+        decision = policy.decide(obs)
+        t1 = perf_counter_ns()
+        r = plant.step(drive, k, soc, decision.u)
+        rows.append((soc, decision.u, (t1 - t0) / 1000.0, decision.fallback, r))
+        soc = r.soc_next
+
+    columns = _columns(cycle, demand, rows)
+    return Trajectory(
+        strategy=policy.name,
+        cycle=cycle.name,
+        columns=columns,
+        vehicle=vehicle,
+        sample_time_s=cycle.sample_time_s,
+        distance_km=cycle.distance_km,
+        policy_settings=policy.describe(),
+    )
+
+
+def _columns(cycle: Cycle, demand: DriveDemand, rows: list[tuple]) -> dict[str, np.ndarray]:
+    n = len(rows)
+    results = [r[4] for r in rows]
+
+    def field(name: str) -> np.ndarray:
+        return np.fromiter((getattr(r, name) for r in results), dtype=float, count=n)
+
+    columns: dict[str, np.ndarray] = {
+        "time_s": cycle.time_s[:n],
+        "speed_mps": demand.speed_mps,
+        "accel_mps2": demand.accel_mps2,
+        "grade_pct": demand.grade_pct,
+        "gear": demand.gear.astype(float),
+        "demand_torque_nm": demand.demand_torque_nm,
+        "u_request": np.fromiter((r[1] for r in rows), dtype=float, count=n),
+        "u": field("u"),
+        "engine_torque_nm": field("engine_torque_nm"),
+        "engine_speed_radps": field("engine_speed_radps"),
+        "motor_torque_nm": field("motor_torque_nm"),
+        "motor_speed_radps": field("motor_speed_radps"),
+        "brake_torque_nm": field("brake_torque_nm"),
+        "fuel_rate_gps": field("fuel_rate_gps"),
+        "battery_power_w": field("battery_power_w"),
+        "battery_voc_v": field("battery_voc_v"),
+        "battery_r_ohm": field("battery_r_ohm"),
+        "soc": np.fromiter((r[0] for r in rows), dtype=float, count=n),
+        "soc_next": field("soc_next"),
+        "compute_us": np.fromiter((r[2] for r in rows), dtype=float, count=n),
+        "fallback": np.fromiter((r[3] for r in rows), dtype=bool, count=n),
+        "override": np.fromiter((r.overridden for r in results), dtype=bool, count=n),
+        "shortfall_nm": field("shortfall_nm"),
+        "violation": np.fromiter((r.violation for r in results), dtype=bool, count=n),
+    }
+    assert tuple(columns) == TRACE_COLUMNS
+    return columns

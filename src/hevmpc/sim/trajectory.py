@@ -1,0 +1,188 @@
+"""The result of a simulation: a trajectory that saves, loads, summarises and tabulates itself.
+
+``trace.csv`` has one row per step; ``soc`` is the value at the start of the step, so row k+1
+follows from row k by the plant's Eq. 3 with that row's ``battery_power_w``, ``battery_voc_v`` and
+``battery_r_ohm``. Numbers are written with 17 significant digits, which round-trips a double
+exactly, so the identities can be checked from the file alone.
+
+Two figures make strategies that end at different SOC comparable (SPEC ``summary.json``):
+
+- ``fuel_kg_soc_corrected``: fuel plus the fuel that would restore the battery's chemical energy
+  change, C x integral of Vc over [SOC_final, SOC_initial], at the engine-to-battery efficiency
+  ``economics.soc_correction_efficiency`` and the fuel's lower heating value (a credit when the
+  battery ends fuller).
+- ``cost_usd``: the paper's cost as PARAMS.md reads its Table II: fuel price x fuel + electricity
+  price x E x (1 - SOC_final), the grid cost of refilling the pack; E is this vehicle's pack energy.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hevmpc.vehicle.vehicle import Vehicle
+
+TRACE_COLUMNS = (
+    "time_s",
+    "speed_mps",
+    "accel_mps2",
+    "grade_pct",
+    "gear",
+    "demand_torque_nm",
+    "u_request",
+    "u",
+    "engine_torque_nm",
+    "engine_speed_radps",
+    "motor_torque_nm",
+    "motor_speed_radps",
+    "brake_torque_nm",
+    "fuel_rate_gps",
+    "battery_power_w",
+    "battery_voc_v",
+    "battery_r_ohm",
+    "soc",
+    "soc_next",
+    "compute_us",
+    "fallback",
+    "override",
+    "shortfall_nm",
+    "violation",
+)
+FLAG_COLUMNS = ("fallback", "override", "violation")
+J_PER_KWH = 3.6e6
+_PERCENTILE = 99
+
+
+def soc_correction_fuel_kg(vehicle: Vehicle, soc_initial: float, soc_final: float) -> float:
+    """Fuel that restores the battery's chemical energy from ``soc_final`` to ``soc_initial``."""
+    b = vehicle.battery
+    grid = np.linspace(soc_final, soc_initial, 65)
+    energy_j = float(np.trapezoid(b.voc(grid), grid)) * b.capacity_as
+    e = vehicle.params.economics
+    return energy_j / (vehicle.params.engine.lower_heating_value_jpkg * e.soc_correction_efficiency)
+
+
+def compute_stats_us(compute_us: NDArray[np.float64]) -> dict[str, float]:
+    if compute_us.size == 0:
+        return {"min": 0.0, "mean": 0.0, "median": 0.0, "p99": 0.0, "max": 0.0}
+    return {
+        "min": float(np.min(compute_us)),
+        "mean": float(np.mean(compute_us)),
+        "median": float(np.median(compute_us)),
+        "p99": float(np.percentile(compute_us, _PERCENTILE)),
+        "max": float(np.max(compute_us)),
+    }
+
+
+@dataclass
+class Trajectory:
+    strategy: str
+    cycle: str
+    columns: dict[str, NDArray[Any]]
+    vehicle: Vehicle
+    sample_time_s: float
+    distance_km: float
+    policy_settings: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.columns["time_s"])
+
+    def __getitem__(self, name: str) -> NDArray[Any]:
+        return self.columns[name]
+
+    @property
+    def soc_initial(self) -> float:
+        return float(self.columns["soc"][0])
+
+    @property
+    def soc_final(self) -> float:
+        return float(self.columns["soc_next"][-1])
+
+    @property
+    def fuel_kg(self) -> float:
+        return float(np.sum(self.columns["fuel_rate_gps"]) * self.sample_time_s / 1000.0)
+
+    def summary(self) -> dict[str, Any]:
+        p = self.vehicle.params
+        fuel = self.fuel_kg
+        soc_all = np.concatenate([self.columns["soc"], [self.soc_final]])
+        fuel_l = fuel / p.engine.fuel_density_kgpl
+        corrected = fuel + soc_correction_fuel_kg(self.vehicle, self.soc_initial, self.soc_final)
+        e = p.economics
+        cost = e.fuel_price_usd_per_kg * fuel + e.electricity_price_usd_per_kwh * p.battery.energy_kwh * (
+            1.0 - self.soc_final
+        )
+        return {
+            "strategy": self.strategy,
+            "cycle": self.cycle,
+            "steps": self.steps,
+            "duration_s": self.steps * self.sample_time_s,
+            "distance_km": self.distance_km,
+            "fuel_kg": fuel,
+            "fuel_l_per_100km": fuel_l / self.distance_km * 100.0 if self.distance_km > 0 else 0.0,
+            "soc_initial": self.soc_initial,
+            "soc_final": self.soc_final,
+            "soc_min": float(np.min(soc_all)),
+            "soc_max": float(np.max(soc_all)),
+            "fuel_kg_soc_corrected": corrected,
+            "soc_correction": "fuel to restore C*int(Vc dSOC) at economics.soc_correction_efficiency",
+            "cost_usd": cost,
+            "cost_method": "fuel_price*fuel_kg + electricity_price*E_kWh*(1 - soc_final)",
+            "compute_us": compute_stats_us(self.columns["compute_us"]),
+            "fallbacks": int(np.sum(self.columns["fallback"])),
+            "constraint_violations": int(np.sum(self.columns["violation"])),
+            "overrides": int(np.sum(self.columns["override"])),
+            "policy": self.policy_settings,
+            "vehicle": {
+                "name": p.name,
+                "battery_capacity_as": p.battery.capacity_as,
+                "battery_energy_kwh": p.battery.energy_kwh,
+                "soc_lower": p.battery.soc_lower,
+                "soc_upper": p.battery.soc_upper,
+                "sample_time_s": p.sample_time_s,
+            },
+        }
+
+    def to_dataframe(self):  # -> pandas.DataFrame
+        import pandas as pd
+
+        return pd.DataFrame({name: self.columns[name] for name in TRACE_COLUMNS})
+
+    def save(self, out_dir: str | Path) -> None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        with open(out / "trace.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(TRACE_COLUMNS)
+            cols = [self.columns[name] for name in TRACE_COLUMNS]
+            for row in zip(*cols, strict=True):
+                writer.writerow([format(float(x), ".17g") for x in row])
+        (out / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, out_dir: str | Path, vehicle: Vehicle | None = None) -> Trajectory:
+        out = Path(out_dir)
+        summary = json.loads((out / "summary.json").read_text())
+        with open(out / "trace.csv", newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader)
+            data = np.array([[float(x) for x in row] for row in reader])
+        columns = {name: data[:, i] for i, name in enumerate(header)}
+        for flag in FLAG_COLUMNS:
+            columns[flag] = columns[flag].astype(bool)
+        return cls(
+            strategy=summary["strategy"],
+            cycle=summary["cycle"],
+            columns=columns,
+            vehicle=vehicle or Vehicle.default(),
+            sample_time_s=summary["vehicle"]["sample_time_s"],
+            distance_km=summary["distance_km"],
+            policy_settings=summary.get("policy", {}),
+        )

@@ -1,0 +1,204 @@
+"""The plant: one step of the powertrain on the component maps, protecting itself.
+
+The torque split follows the paper's Eq. 1: for positive demand Td the engine gives u Td and the
+motor (1 - u) Td, and the engine runs (B = 1) also at u = 0. The rest is what a real ECU and
+battery management do, and the paper leaves open:
+
+- Requests beyond a limit are overridden: engine full-load torque, motor motoring torque, the
+  battery power limit, and the SOC bounds (the next SOC by Eq. 3 may not leave
+  [soc_lower, soc_upper]). The applied split is then the nearest feasible one; where that needs
+  the motor to generate under positive demand (SOC below its lower bound), the plant does so.
+  Each such step is flagged ``overridden`` and counts as a constraint violation: a good strategy
+  never needs it.
+- Braking (Td <= 0 while moving): the engine cuts fuel; the motor regenerates down to its
+  generating limit, the battery power limit and the SOC upper bound; friction brakes take the
+  rest. The strategy's u has no effect and the applied u is recorded as 0.
+- Standstill: engine off, motor idle, no fuel, no battery power.
+- Demand beyond engine plus motor capability is not met: the shortfall is recorded and counts
+  as a violation (it does not occur on the standard cycles).
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass
+
+from hevmpc.vehicle.equations import battery_current_a, battery_power_for_current
+from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
+
+SOC_TOLERANCE = 1e-9
+"""Slack on the SOC bounds for floating-point rounding when a bound is met exactly."""
+TORQUE_TOLERANCE_NM = 1e-6
+_BISECTION_STEPS = 40
+
+
+def interp1(x: float, xs: list[float], ys: list[float]) -> float:
+    """Linear interpolation on plain lists, held at the ends (the per-step hot path)."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    i = bisect_right(xs, x) - 1
+    x0 = xs[i]
+    return ys[i] + (x - x0) / (xs[i + 1] - x0) * (ys[i + 1] - ys[i])
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    u: float
+    """Applied split Te / Td (0 while braking or at standstill)."""
+    engine_torque_nm: float
+    engine_speed_radps: float
+    motor_torque_nm: float
+    motor_speed_radps: float
+    brake_torque_nm: float
+    """Friction braking at the shaft (negative)."""
+    fuel_rate_gps: float
+    battery_power_w: float
+    battery_voc_v: float
+    battery_r_ohm: float
+    soc_next: float
+    overridden: bool
+    shortfall_nm: float
+    violation: bool
+
+
+class PreparedDrive:
+    """Per-step lookups of one cycle, prepared once so that a step costs microseconds."""
+
+    def __init__(self, vehicle: Vehicle, demand: DriveDemand) -> None:
+        self.demand = demand
+        self.n_steps = demand.n_steps
+        self.td = demand.demand_torque_nm.tolist()
+        self.we = demand.engine_speed_radps.tolist()
+        self.wm = demand.motor_speed_radps.tolist()
+        self.moving = demand.moving.tolist()
+        self.te_max = demand.engine_max_torque_nm.tolist()
+        self.tm_max = demand.motor_max_torque_nm.tolist()
+        self.tgen = demand.motor_max_generator_torque_nm.tolist()
+        self.engine_torque_grid = vehicle.engine.torque_nm.tolist()
+        self.fuel_rows = vehicle.engine.rows_at(demand.engine_speed_radps).tolist()
+        self.motor_torque_grid = vehicle.motor.torque_nm.tolist()
+        self.power_rows = vehicle.motor.rows_at(demand.motor_speed_radps).tolist()
+
+
+class Plant:
+    """Steps the powertrain on its maps; ``step`` is the only place the state advances."""
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        self.vehicle = vehicle
+        b = vehicle.battery
+        self._soc = b.soc.tolist()
+        self._voc = b.voc_v.tolist()
+        self._r_dis = b.r_discharge_ohm.tolist()
+        self._r_chg = b.r_charge_ohm.tolist()
+        self.capacity_as = float(b.capacity_as)
+        self.power_limit_w = float(b.power_limit_w)
+        self.soc_lower = float(b.soc_lower)
+        self.soc_upper = float(b.soc_upper)
+        self.dt_s = float(vehicle.sample_time_s)
+
+    def prepare(self, demand: DriveDemand) -> PreparedDrive:
+        return PreparedDrive(self.vehicle, demand)
+
+    def power_bounds_w(self, soc: float) -> tuple[float, float]:
+        """Battery power range that keeps the next SOC in bounds and respects the power limit."""
+        voc = interp1(soc, self._soc, self._voc)
+        i_max = (soc - self.soc_lower) * self.capacity_as / self.dt_s
+        r_hi = interp1(soc, self._soc, self._r_dis if i_max > 0 else self._r_chg)
+        p_hi = (
+            voc * voc / (4 * r_hi)
+            if i_max >= voc / (2 * r_hi)
+            else battery_power_for_current(voc, r_hi, i_max)
+        )
+        i_min = (soc - self.soc_upper) * self.capacity_as / self.dt_s
+        r_lo = interp1(soc, self._soc, self._r_chg if i_min < 0 else self._r_dis)
+        p_lo = battery_power_for_current(voc, r_lo, i_min)
+        return max(p_lo, -self.power_limit_w), min(p_hi, self.power_limit_w)
+
+    def step(self, drive: PreparedDrive, k: int, soc: float, u: float) -> StepResult:
+        """Advance one sample time from ``soc`` with requested split ``u`` at step ``k``."""
+        we = drive.we[k]
+        wm = drive.wm[k]
+        if not drive.moving[k]:
+            voc = interp1(soc, self._soc, self._voc)
+            r = interp1(soc, self._soc, self._r_dis)
+            return StepResult(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, voc, r, soc, False, 0.0, False)
+
+        td = drive.td[k]
+        grid = drive.motor_torque_grid
+        row = drive.power_rows[k]
+        p_lo, p_hi = self.power_bounds_w(soc)
+        overridden = False
+        shortfall = 0.0
+        if td > 0:
+            u_req = u if u == u else 1.0  # NaN request: engine only, flagged below
+            if u_req != u or u_req < 0.0 or u_req > 1.0:
+                overridden = True
+                u_req = min(max(u_req, 0.0), 1.0)
+            tm_req = (1.0 - u_req) * td
+            lo = max(td - drive.te_max[k], -drive.tgen[k])
+            hi = min(td, drive.tm_max[k])
+            if lo > hi:  # beyond engine plus motor: deliver both maxima
+                lo = hi
+            tm = min(max(tm_req, lo), hi)
+            pb = interp1(tm, grid, row)
+            if pb > p_hi:
+                tm = self._torque_at_power(p_hi, lo, tm, grid, row, keep_low=True)
+            elif pb < p_lo:
+                tm = self._torque_at_power(p_lo, tm, hi, grid, row, keep_low=False)
+            te = min(td - tm, drive.te_max[k])
+            shortfall = td - tm - te
+            if abs(tm - tm_req) > TORQUE_TOLERANCE_NM:
+                overridden = True
+            brake = 0.0
+            fuel = interp1(te, drive.engine_torque_grid, drive.fuel_rows[k])
+            u_applied = te / td
+        else:
+            tm = max(td, -drive.tgen[k])
+            if interp1(tm, grid, row) < p_lo:
+                tm = self._torque_at_power(p_lo, tm, 0.0, grid, row, keep_low=False)
+            te = 0.0
+            brake = td - tm
+            fuel = 0.0
+            u_applied = 0.0
+        pb = interp1(tm, grid, row)
+        voc = interp1(soc, self._soc, self._voc)
+        r = interp1(soc, self._soc, self._r_dis if pb > 0 else self._r_chg)
+        soc_next = soc - battery_current_a(voc, r, pb) * self.dt_s / self.capacity_as
+        violation = (
+            overridden
+            or shortfall > TORQUE_TOLERANCE_NM
+            or soc_next < self.soc_lower - SOC_TOLERANCE
+            or soc_next > self.soc_upper + SOC_TOLERANCE
+        )
+        return StepResult(
+            u_applied, te, we, tm, wm, brake, fuel, pb, voc, r, soc_next, overridden, shortfall, violation
+        )
+
+    @staticmethod
+    def _torque_at_power(
+        target_w: float, t_ok: float, t_bad: float, grid: list[float], row: list[float], *, keep_low: bool
+    ) -> float:
+        """Bisection for the torque between an admissible and an inadmissible one where the
+        battery power meets ``target_w``; returns the admissible side."""
+        p_ok = interp1(t_ok, grid, row)
+        if (keep_low and p_ok > target_w) or (not keep_low and p_ok < target_w):
+            return t_ok  # nothing in range is admissible: the nearest bound
+        a, b = t_ok, t_bad
+        for _ in range(_BISECTION_STEPS):
+            mid = 0.5 * (a + b)
+            p = interp1(mid, grid, row)
+            if (p <= target_w) if keep_low else (p >= target_w):
+                a = mid
+            else:
+                b = mid
+        return a
+
+
+def fuel_kg(fuel_rate_gps: float, dt_s: float) -> float:
+    return fuel_rate_gps * dt_s / 1000.0
+
+
+__all__ = ["Plant", "PreparedDrive", "StepResult", "interp1", "math"]

@@ -1,0 +1,29 @@
+"""Shared fixtures: the default vehicle and small synthetic cycles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.vehicle.vehicle import Vehicle
+
+
+@pytest.fixture(scope="session")
+def vehicle() -> Vehicle:
+    return Vehicle.default()
+
+
+def urban_cycle(duration_s: int = 300, peak_mps: float = 14.0, name: str = "urban-test") -> Cycle:
+    """Stop-and-go trace: trapezoidal trips separated by stops."""
+    t = np.arange(duration_s + 1, dtype=float)
+    period = 75.0
+    phase = t % period
+    v = np.clip(np.minimum(phase / 10.0, (period - 15.0 - phase) / 6.0), 0.0, 1.0) * peak_mps
+    v[-1] = 0.0
+    return Cycle.from_arrays(name, t, v)
+
+
+@pytest.fixture(scope="session")
+def urban() -> Cycle:
+    return urban_cycle()
