@@ -1,33 +1,40 @@
-"""Strategies: everything that maps an observation to a torque split."""
+"""Strategies: everything that maps an observation to a torque split.
+
+Strategies are found by name; heavy ones (NMPC with CasADi, the network) are imported only when
+asked for.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
 
 from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy, Preview
-from hevmpc.policies.ecms import EcmsPolicy
-from hevmpc.policies.rule import RulePolicy
 from hevmpc.vehicle.vehicle import Vehicle
 
-PolicyFactory = Callable[..., Policy]
-_REGISTRY: dict[str, PolicyFactory] = {"rule": RulePolicy, "ecms": EcmsPolicy}
-
-
-def register_policy(name: str, factory: PolicyFactory) -> None:
-    _REGISTRY[name] = factory
+_REGISTRY: dict[str, str] = {
+    "rule": "hevmpc.policies.rule:RulePolicy",
+    "ecms": "hevmpc.policies.ecms:EcmsPolicy",
+    "nmpc": "hevmpc.policies.nmpc:NmpcPolicy",
+    "dnn": "hevmpc.policies.neural:NeuralPolicy",
+    "dp": "hevmpc.dp.policy:DpPolicy",
+}
 
 
 def policy_names() -> list[str]:
-    return sorted(_REGISTRY)
+    return list(_REGISTRY)
 
 
 def make_policy(name: str, vehicle: Vehicle, **options: object) -> Policy:
+    """Build a strategy by name: ``rule``, ``ecms``, ``nmpc`` (``horizon``, ``lambda_file``),
+    ``dnn`` (``policy_dir``, ``horizon``) or ``dp`` (``cycle``, ``soc0``)."""
     try:
-        factory = _REGISTRY[name]
+        target = _REGISTRY[name]
     except KeyError:
         raise InputError(f"unknown strategy {name!r} (known: {', '.join(policy_names())})") from None
+    module_name, attr = target.split(":")
+    factory = getattr(importlib.import_module(module_name), attr)
     return factory(vehicle, **options)
 
 
-__all__ = ["Decision", "Observation", "Policy", "Preview", "make_policy", "policy_names", "register_policy"]
+__all__ = ["Decision", "Observation", "Policy", "Preview", "make_policy", "policy_names"]
