@@ -164,7 +164,10 @@ def format_summary(s: dict) -> str:
 
 
 def _register_optional_commands() -> None:
-    """Commands whose modules pull in heavy dependencies are added here."""
+    """Commands that live beside the code they drive."""
+    from hevmpc.dp.cli import dp_command
+
+    app.command("dp")(dp_command)
     try:
         from hevmpc.cycles.route import route_app
     except ImportError:  # pragma: no cover - the route module ships with the package
