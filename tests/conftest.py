@@ -15,12 +15,12 @@ def vehicle() -> Vehicle:
 
 
 def urban_cycle(duration_s: int = 300, peak_mps: float = 14.0, name: str = "urban-test") -> Cycle:
-    """Stop-and-go trace: trapezoidal trips separated by stops."""
+    """Stop-and-go trace: trapezoidal trips of 75 s, each ending with a stop; ``duration_s`` a
+    multiple of 75 ends at rest."""
     t = np.arange(duration_s + 1, dtype=float)
     period = 75.0
     phase = t % period
     v = np.clip(np.minimum(phase / 10.0, (period - 15.0 - phase) / 6.0), 0.0, 1.0) * peak_mps
-    v[-1] = 0.0
     return Cycle.from_arrays(name, t, v)
 
 

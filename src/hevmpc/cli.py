@@ -95,11 +95,10 @@ def vehicle_fit(
     if as_json:
         typer.echo(json.dumps(report, indent=2))
         return
-    names = {
-        "fuel_rate_gps": ("fuel rate a0..a5", report["fuel_rate_gps"]["coefficients_a0_a5"]),
-        "battery_power_w": ("battery power b0..b5", report["battery_power_w"]["coefficients_b0_b5"]),
-    }
-    for key, (label, coefficients) in names.items():
+    for label, coefficients in (
+        ("fuel rate a0..a5 (g/s)", report["fuel_rate_gps"]["coefficients_a0_a5"]),
+        ("battery power b0..b5 (W)", report["battery_power_w"]["coefficients_b0_b5"]),
+    ):
         typer.echo(f"{label}: " + ", ".join(f"{c:.5g}" for c in coefficients))
     typer.echo(f"{'fit':<30} {'R2':>8} {'RMSE':>10} {'max err':>10} unit")
     for key, q in report["quality"].items():
@@ -148,7 +147,7 @@ def simulate(
     with atomic_output_dir(out, force=force) as tmp:
         trajectory.save(tmp)
     if not quiet:
-        s = trajectory.summary()
+        trajectory.summary()
         typer.echo(format_summary(trajectory.summary()) + f" -> {out}")
 
 

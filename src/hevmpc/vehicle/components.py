@@ -30,9 +30,7 @@ UG_TO_G = 1e-6
 FloatArray = NDArray[np.float64]
 
 
-def bilinear(
-    x_grid: FloatArray, y_grid: FloatArray, table: FloatArray, x: Any, y: Any
-) -> FloatArray:
+def bilinear(x_grid: FloatArray, y_grid: FloatArray, table: FloatArray, x: Any, y: Any) -> FloatArray:
     """Bilinear interpolation of ``table[i, j]`` at (x, y), held at the grid's edges."""
     xa = np.clip(np.asarray(x, dtype=float), x_grid[0], x_grid[-1])
     ya = np.clip(np.asarray(y, dtype=float), y_grid[0], y_grid[-1])

@@ -20,7 +20,6 @@ battery management do, and the paper leaves open:
 
 from __future__ import annotations
 
-import math
 from bisect import bisect_right
 from dataclasses import dataclass
 
@@ -144,10 +143,10 @@ class Plant:
                 lo = hi
             tm = min(max(tm_req, lo), hi)
             pb = interp1(tm, grid, row)
-            if pb > p_hi:
-                tm = self._torque_at_power(p_hi, lo, tm, grid, row, keep_low=True)
+            if pb > p_hi:  # the battery comes first: below ``lo`` the demand goes unmet
+                tm = self._torque_at_power(p_hi, -drive.tgen[k], tm, grid, row, keep_low=True)
             elif pb < p_lo:
-                tm = self._torque_at_power(p_lo, tm, hi, grid, row, keep_low=False)
+                tm = self._torque_at_power(p_lo, hi, tm, grid, row, keep_low=False)
             te = min(td - tm, drive.te_max[k])
             shortfall = td - tm - te
             if abs(tm - tm_req) > TORQUE_TOLERANCE_NM:
@@ -158,7 +157,7 @@ class Plant:
         else:
             tm = max(td, -drive.tgen[k])
             if interp1(tm, grid, row) < p_lo:
-                tm = self._torque_at_power(p_lo, tm, 0.0, grid, row, keep_low=False)
+                tm = self._torque_at_power(p_lo, 0.0, tm, grid, row, keep_low=False)
             te = 0.0
             brake = td - tm
             fuel = 0.0
@@ -195,10 +194,3 @@ class Plant:
             else:
                 b = mid
         return a
-
-
-def fuel_kg(fuel_rate_gps: float, dt_s: float) -> float:
-    return fuel_rate_gps * dt_s / 1000.0
-
-
-__all__ = ["Plant", "PreparedDrive", "StepResult", "interp1", "math"]

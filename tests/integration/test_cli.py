@@ -1,0 +1,105 @@
+"""The command line as a user meets it: exit codes, one-line errors, nothing written on failure."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hevmpc import __version__
+
+
+def run(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "hevmpc.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+def test_version():
+    r = run("--version")
+    assert r.returncode == 0 and __version__ in r.stdout
+
+
+def test_cycles_list_json():
+    r = run("cycles", "list", "--json", "--no-route")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)
+    names = {row["name"] for row in rows}
+    assert {"udds", "hwfet", "wltc3", "nedc"} <= names
+    for row in rows:
+        assert {"name", "duration_s", "distance_km", "source"} <= set(row)
+
+
+def test_cycles_export_roundtrip(tmp_path):
+    out = tmp_path / "udds.csv"
+    assert run("cycles", "export", "udds", "--out", str(out)).returncode == 0
+    r = run("simulate", "--cycle", str(out), "--strategy", "rule", "--out", str(tmp_path / "r"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert s["steps"] == 1369
+    again = run("cycles", "export", "udds", "--out", str(out))
+    assert again.returncode == 2 and again.stderr.startswith("error:")
+
+
+def test_simulate_writes_trace_and_summary(tmp_path):
+    out = tmp_path / "r"
+    r = run("simulate", "--cycle", "nedc", "--strategy", "ecms", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert (out / "trace.csv").exists() and (out / "summary.json").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["r"]  # no temporary folders left
+
+
+def error_line(r):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--cycle", "nosuch", "--strategy", "rule"], "unknown cycle"),
+        (["--cycle", "udds", "--strategy", "magic"], "unknown strategy"),
+        (["--cycle", "udds", "--strategy", "rule", "--soc0", "0.95"], "outside the SOC bounds"),
+        (["--cycle", "udds", "--strategy", "rule", "--vehicle", "missing.toml"], "cannot read vehicle file"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, match):
+    out = tmp_path / "r"
+    line = error_line(run("simulate", *args, "--out", str(out)))
+    assert match in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_cycle_file_names_row_and_column(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,speed_mps\n0,0\n1,x\n")
+    line = error_line(
+        run("simulate", "--cycle", str(bad), "--strategy", "rule", "--out", str(tmp_path / "r"))
+    )
+    assert "bad.csv: row 3, column 'speed_mps'" in line
+    assert not (tmp_path / "r").exists()
+
+
+def test_existing_output_refused_then_replaced_with_force(tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "old.txt").write_text("x")
+    error_line(run("simulate", "--cycle", "nedc", "--strategy", "rule", "--out", str(out)))
+    assert (out / "old.txt").exists()
+    r = run("simulate", "--cycle", "nedc", "--strategy", "rule", "--out", str(out), "--force")
+    assert r.returncode == 0, r.stderr
+    assert not (out / "old.txt").exists() and (out / "summary.json").exists()
+
+
+def test_usage_error_exits_2():
+    r = run("simulate", "--strategy", "rule")
+    assert r.returncode == 2
+
+
+def test_vehicle_fit_reports_quality():
+    r = run("vehicle", "fit", "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["quality"]["fuel_rate_gps"]["r2"] > 0.99
