@@ -20,19 +20,33 @@ from hevmpc.vehicle.vehicle import Vehicle
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
 class Preview:
-    """Steps k .. k+N-1 of the drive, as read-only views into the prepared drive."""
+    """Steps k .. k+N-1 of the drive, as read-only views into the prepared drive.
 
-    accel_mps2: FloatArray
-    speed_mps: FloatArray
-    demand_torque_nm: FloatArray
-    motor_speed_radps: FloatArray
-    engine_speed_radps: FloatArray
-    motor_max_generator_torque_nm: FloatArray
-    engine_max_torque_nm: FloatArray
-    motor_max_torque_nm: FloatArray
-    moving: NDArray[np.bool_]
+    Each field is an array of length N, made on first access (most strategies read few)."""
+
+    __slots__ = ("_k", "_windows")
+
+    def __init__(self, windows: dict[str, np.ndarray], k: int) -> None:
+        self._windows = windows
+        self._k = k
+
+    def _row(self, name: str) -> FloatArray:
+        return self._windows[name][self._k]
+
+    accel_mps2 = property(lambda self: self._row("accel_mps2"))
+    speed_mps = property(lambda self: self._row("speed_mps"))
+    demand_torque_nm = property(lambda self: self._row("demand_torque_nm"))
+    motor_speed_radps = property(lambda self: self._row("motor_speed_radps"))
+    engine_speed_radps = property(lambda self: self._row("engine_speed_radps"))
+    motor_max_generator_torque_nm = property(lambda self: self._row("motor_max_generator_torque_nm"))
+    engine_max_torque_nm = property(lambda self: self._row("engine_max_torque_nm"))
+    motor_max_torque_nm = property(lambda self: self._row("motor_max_torque_nm"))
+    moving = property(lambda self: self._row("moving"))
+
+    @property
+    def horizon(self) -> int:
+        return int(self._windows["accel_mps2"].shape[1])
 
 
 @dataclass(frozen=True, slots=True)

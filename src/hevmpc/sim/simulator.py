@@ -62,7 +62,6 @@ def simulate(
     plant = Plant(vehicle)
     drive = plant.prepare(demand)
     windows = preview_windows(demand, horizon)
-    w = [windows[name] for name in _PREVIEW_FIELDS]
     speed = demand.speed_mps.tolist()
     accel = demand.accel_mps2.tolist()
     te_max = demand.engine_max_torque_nm.tolist()
@@ -83,7 +82,7 @@ def simulate(
             te_max[k],
             tm_max[k],
             drive.moving[k],
-            Preview(w[0][k], w[1][k], w[2][k], w[3][k], w[4][k], w[5][k], w[6][k], w[7][k], w[8][k]),
+            Preview(windows, k),
         )
         t0 = perf_counter_ns()
         decision = policy.decide(obs)

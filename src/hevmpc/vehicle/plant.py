@@ -97,6 +97,15 @@ class Plant:
         self.soc_lower = float(b.soc_lower)
         self.soc_upper = float(b.soc_upper)
         self.dt_s = float(vehicle.sample_time_s)
+        # Away from the SOC bounds by more than one step at the power limit can move, the bounds
+        # cannot bind and the battery range is just the power limit (saves the hot path a lot).
+        worst_current = max(
+            float(battery_current_a(v, r, self.power_limit_w))
+            for v, r in zip(self._voc, self._r_dis, strict=True)
+            if v * v > 4 * r * self.power_limit_w
+        )
+        margin = 2.0 * max(worst_current, self.power_limit_w / min(self._voc)) * self.dt_s / self.capacity_as
+        self._free_soc_range = (self.soc_lower + margin, self.soc_upper - margin)
 
     def prepare(self, demand: DriveDemand) -> PreparedDrive:
         return PreparedDrive(self.vehicle, demand)
@@ -128,7 +137,10 @@ class Plant:
         td = drive.td[k]
         grid = drive.motor_torque_grid
         row = drive.power_rows[k]
-        p_lo, p_hi = self.power_bounds_w(soc)
+        if self._free_soc_range[0] < soc < self._free_soc_range[1]:
+            p_lo, p_hi = -self.power_limit_w, self.power_limit_w
+        else:
+            p_lo, p_hi = self.power_bounds_w(soc)
         overridden = False
         shortfall = 0.0
         if td > 0:
