@@ -1,0 +1,510 @@
+"""Repeated drives of one route: generation with SUMO, the drive set on disk, the average drive.
+
+``generate_drives`` builds the route's network once, then simulates each drive with its own
+random generator (children of ``numpy.random.SeedSequence(seed)``), in parallel worker processes
+when there are several. A failed drive (ego stuck, teleported, in a collision) is redrawn from a
+fresh child of its own seed, so the other drives do not change, and the redraw is logged and
+recorded in ``drives.json``. The same route and seed give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from multiprocessing import get_all_start_methods, get_context
+from multiprocessing.context import BaseContext
+from pathlib import Path
+
+import numpy as np
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.cycles.route.model import Route, route_from_data
+from hevmpc.cycles.route.network import Network, build_network
+from hevmpc.cycles.route.simulation import STANDSTILL_MPS, STEP_LENGTH_S, DriveRun, run_drive
+from hevmpc.cycles.route.sumo_tools import SumoError, SumoTools, find_sumo
+from hevmpc.cycles.route.variation import (
+    SCENARIOS,
+    TRAINED,
+    TRAINED_SCENARIO,
+    UNTRAINED,
+    UNTRAINED_SCENARIOS,
+    DriveSettings,
+    draw_settings,
+)
+from hevmpc.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DRIVES_FILE = "drives.json"
+FIGURE_FILE = "drives.png"
+FORMAT = "hevmpc-route-drives/1"
+DEFAULT_N_DRIVES = 12
+DEFAULT_UNTRAINED_FRACTION = 0.25
+"""12 drives, 9 trained and 3 untrained: the paper's Table 3 evaluates three untrained drives."""
+MAX_N_DRIVES = 1000
+MAX_ATTEMPTS = 5
+"""A drive is redrawn at most this many times less one; then generation fails."""
+BAND_SIGMA = 1.5
+"""Half-width of the trained band in standard deviations (paper Fig. 2: the shaded +-1.5 sigma)."""
+DISTANCE_GRID_M = 5.0
+"""Spacing of the distance grid on which speeds are compared and averaged."""
+AVERAGE_STOP_ACCEL_MPS2 = 1.5
+"""Braking into and pulling away from a stop inserted in the average drive (a calm driver)."""
+STOP_CLUSTER_M = 100.0
+"""Standstills of different drives closer than this are at the same place (one queue)."""
+MAX_WORKERS = 8
+
+
+def drive_file(index: int) -> str:
+    return f"drive_{index:03d}.csv"
+
+
+@dataclass(frozen=True)
+class DriveSet:
+    """Drives of one route with their settings; ``info[i]`` describes ``drives[i]``."""
+
+    route: Route
+    seed: int
+    drives: list[Cycle]
+    info: list[dict]
+    untrained_fraction: float
+    generator: dict[str, object] = field(default_factory=dict)
+    """SUMO version, step length and hevmpc version that made the drives."""
+
+    def by_set(self, drive_set: str) -> list[Cycle]:
+        return [c for c, i in zip(self.drives, self.info, strict=True) if i["set"] == drive_set]
+
+    @property
+    def trained(self) -> list[Cycle]:
+        return self.by_set(TRAINED)
+
+    @property
+    def untrained(self) -> list[Cycle]:
+        return self.by_set(UNTRAINED)
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "format": FORMAT,
+            "route": self.route.model_dump(),
+            "route_length_m": self.route.length_m,
+            "seed": self.seed,
+            "n": len(self.drives),
+            "untrained_fraction": self.untrained_fraction,
+            "sample_time_s": STEP_LENGTH_S,
+            "band": {"basis": "trained drives", "sigma": BAND_SIGMA, "distance_grid_m": DISTANCE_GRID_M},
+            "generator": self.generator,
+            "drives": self.info,
+        }
+
+    def to_dir(self, path: str | Path) -> Path:
+        """Write ``drive_NNN.csv`` per drive, ``drives.json`` and the figure ``drives.png``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        for cycle, info in zip(self.drives, self.info, strict=True):
+            cycle.to_csv(path / info["file"])
+        (path / DRIVES_FILE).write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        from hevmpc.cycles.route.figure import plot_drives
+
+        plot_drives(self, path / FIGURE_FILE)
+        return path
+
+    @classmethod
+    def from_dir(cls, path: str | Path) -> DriveSet:
+        """Read a folder written by ``to_dir`` (or ``hevmpc route drives``)."""
+        path = Path(path)
+        index = path / DRIVES_FILE
+        try:
+            data = json.loads(index.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: no {DRIVES_FILE} (not a route drives folder)") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"{index}: cannot read ({exc})") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise InputError(f"{index}: format is not {FORMAT!r}")
+        try:
+            route = route_from_data(data["route"], source=f"{index}: route")
+            drives = []
+            for info in data["drives"]:
+                cycle = Cycle.from_csv(path / info["file"], name=info["name"])
+                drives.append(replace(cycle, source=_source(route, data["seed"]), metadata=dict(info)))
+            return cls(
+                route,
+                int(data["seed"]),
+                drives,
+                list(data["drives"]),
+                float(data["untrained_fraction"]),
+                dict(data.get("generator", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"{index}: malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _source(route: Route, seed: int) -> str:
+    return f"SUMO drive of route {route.name} (seed {seed})"
+
+
+def drive_sets(n: int, untrained_fraction: float) -> list[str]:
+    """Scenario of each drive: trained drives first, then untrained ones taking turns."""
+    n_untrained = round(n * untrained_fraction)
+    n_trained = n - n_untrained
+    return [TRAINED_SCENARIO] * n_trained + [
+        UNTRAINED_SCENARIOS[j % len(UNTRAINED_SCENARIOS)] for j in range(n_untrained)
+    ]
+
+
+@dataclass(frozen=True)
+class _Job:
+    route: Route
+    network: Network
+    tools: SumoTools
+    folder: Path
+    index: int
+    scenario: str
+    seed: np.random.SeedSequence
+
+
+@dataclass
+class _Done:
+    index: int
+    settings: DriveSettings
+    run: DriveRun
+    attempt: int
+    spawn_key: tuple[int, ...]
+    """Of the SeedSequence (with the ``seed`` as entropy) that drew the drive's settings."""
+    redraws: list[dict[str, object]]
+
+
+def _attempt_seed(child: np.random.SeedSequence, attempt: int) -> np.random.SeedSequence:
+    if attempt == 0:
+        return child
+    return np.random.SeedSequence(child.entropy, spawn_key=(*child.spawn_key, attempt))
+
+
+def _simulate(job: _Job) -> _Done:
+    redraws: list[dict[str, object]] = []
+    scenario = SCENARIOS[job.scenario]
+    for attempt in range(MAX_ATTEMPTS):
+        seed = _attempt_seed(job.seed, attempt)
+        settings = draw_settings(job.route, scenario, np.random.default_rng(seed))
+        run = run_drive(job.route, job.network, settings, job.tools, job.folder, f"drive{job.index:03d}")
+        if run.failure is None:
+            return _Done(job.index, settings, run, attempt, tuple(seed.spawn_key), redraws)
+        redraws.append(
+            {
+                "attempt": attempt,
+                "reason": run.failure,
+                "traffic": settings.traffic(),
+                "driver": settings.driver(),
+            }
+        )
+    raise SumoError(
+        f"drive {job.index}: every one of {MAX_ATTEMPTS} attempts failed; last: {redraws[-1]['reason']}"
+    )
+
+
+def _default_workers(n: int) -> int:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(n, cores, MAX_WORKERS))
+
+
+def generate_drives(
+    route: Route,
+    n: int,
+    seed: int,
+    *,
+    untrained_fraction: float = DEFAULT_UNTRAINED_FRACTION,
+    progress: bool = False,
+    workers: int | None = None,
+) -> DriveSet:
+    """Simulate ``n`` drives of ``route`` with SUMO; the same arguments give the same drives.
+
+    ``round(n * untrained_fraction)`` drives are untrained (the last ones), the others trained.
+    ``workers`` processes run drives in parallel (default: one per available core, at most ``n``).
+    """
+    if not isinstance(n, int) or not 1 <= n <= MAX_N_DRIVES:
+        raise InputError(f"number of drives must be an integer from 1 to {MAX_N_DRIVES}, got {n!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    if not 0.0 <= untrained_fraction <= 1.0:
+        raise InputError(f"untrained fraction must be within [0, 1], got {untrained_fraction!r}")
+    scenarios = drive_sets(n, untrained_fraction)
+    tools = find_sumo()
+    workers = _default_workers(n) if workers is None else max(1, min(int(workers), n))
+    children = np.random.SeedSequence(seed).spawn(n)
+    with tempfile.TemporaryDirectory(prefix="hevmpc-route-") as tmp:
+        folder = Path(tmp)
+        network = build_network(route, folder, tools)
+        jobs = [_Job(route, network, tools, folder, i, scenarios[i], children[i]) for i in range(n)]
+        done = _run_jobs(jobs, workers, progress)
+    drives, infos = [], []
+    for d in sorted(done, key=lambda d: d.index):
+        for redraw in d.redraws:
+            log.warning(
+                "route drive %d, attempt %d: %s; redrawn", d.index, redraw["attempt"], redraw["reason"]
+            )
+        cycle, info = _to_cycle(route, seed, d)
+        drives.append(cycle)
+        infos.append(info)
+    generator = {"sumo_version": tools.version, "step_length_s": STEP_LENGTH_S, "hevmpc_version": _version()}
+    _add_band_info(drives, infos)
+    drives = [replace(c, metadata=dict(i)) for c, i in zip(drives, infos, strict=True)]
+    return DriveSet(route, seed, drives, infos, untrained_fraction, generator)
+
+
+def _version() -> str:
+    from hevmpc import __version__
+
+    return __version__
+
+
+def _pool_context() -> BaseContext:
+    # fork: a worker needs no ``if __name__ == "__main__"`` guard in the caller's script, and it
+    # starts in milliseconds. Workers are all forked before the progress bar starts its thread.
+    methods = get_all_start_methods()
+    return get_context("fork" if "fork" in methods else "spawn")
+
+
+def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
+    if workers == 1:
+        out = []
+        with _progress_bar(len(jobs), progress) as advance:
+            for job in jobs:
+                out.append(_simulate(job))
+                advance()
+        return out
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
+        futures: list[Future[_Done]] = [pool.submit(_simulate, job) for job in jobs]
+        try:
+            with _progress_bar(len(jobs), progress) as advance:
+                results = []
+                for fut in futures:
+                    results.append(fut.result())
+                    advance()
+                return results
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
+@contextmanager
+def _progress_bar(total: int, enabled: bool) -> Iterator[Callable[[], None]]:
+    """A rich bar with rate and remaining time when enabled; otherwise nothing."""
+    if not enabled:
+        yield lambda: None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        ProgressColumn,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+    from rich.text import Text
+
+    class RateColumn(ProgressColumn):
+        def render(self, task) -> Text:  # type: ignore[no-untyped-def]
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed * 60:.1f} drives/min" if speed else "-- drives/min")
+
+    columns = (TextColumn("route drives"), BarColumn(), MofNCompleteColumn(), RateColumn())
+    with Progress(*columns, TextColumn("eta"), TimeRemainingColumn()) as bar:
+        task = bar.add_task("drives", total=total)
+        yield lambda: bar.advance(task)
+
+
+def _to_cycle(route: Route, seed: int, d: _Done) -> tuple[Cycle, dict]:
+    name = f"drive_{d.index:03d}"
+    v = d.run.speed_mps
+    t = np.arange(len(v)) * STEP_LENGTH_S
+    grade = route.grade_at(d.run.distance_m)
+    cycle = Cycle.from_arrays(name, t, v, grade, sample_time_s=STEP_LENGTH_S, source=_source(route, seed))
+    at_red = [
+        s for s in d.run.stops if s.get("signal") and str(s.get("signal_state", "")).lower() in ("r", "y")
+    ]
+    info = {
+        "index": d.index,
+        "name": name,
+        "file": drive_file(d.index),
+        "set": d.settings.drive_set,
+        "scenario": d.settings.scenario,
+        "seed_spawn_key": list(d.spawn_key),
+        "attempts": d.attempt + 1,
+        "redraws": d.redraws,
+        "traffic": d.settings.traffic()
+        | {"ego_departed_s": d.run.depart_s, "background_teleports": d.run.background_teleports},
+        "driver": d.settings.driver(),
+        "length_m": round(cycle.distance_km * 1000.0, 2),
+        "duration_s": cycle.duration_s,
+        "stops": cycle.stops,
+        "stops_at_red": len(at_red),
+        "stop_list": d.run.stops,
+        "mean_speed_kph": round(cycle.distance_km / (cycle.duration_s / 3600.0), 3),
+    }
+    return cycle, info
+
+
+# ---- speed by distance, the trained band and the average drive -------------------------------
+
+
+def distance_m(cycle: Cycle) -> np.ndarray:
+    """Distance at each sample, by the trapezoidal rule (as ``Cycle.distance_km``)."""
+    step = 0.5 * (cycle.speed_mps[1:] + cycle.speed_mps[:-1]) * cycle.sample_time_s
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def speed_by_distance(cycle: Cycle, grid_m: np.ndarray, length_m: float | None = None) -> np.ndarray:
+    """The cycle's speed at each distance of ``grid_m``; with ``length_m`` the cycle's distance is
+    first scaled to that length, so that drives of slightly different lengths line up."""
+    s = distance_m(cycle)
+    if length_m is not None and s[-1] > 0:
+        s = s * (length_m / s[-1])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])  # a standstill is one point in distance
+    return np.interp(grid_m, s[keep], cycle.speed_mps[keep])
+
+
+def distance_grid(length_m: float, spacing_m: float = DISTANCE_GRID_M) -> np.ndarray:
+    grid = np.arange(0.0, length_m, spacing_m)
+    return np.append(grid, length_m)
+
+
+def trained_band(drives: list[Cycle], grid_m: np.ndarray, length_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of speed by distance over the given (trained) drives."""
+    speeds = np.array([speed_by_distance(c, grid_m, length_m) for c in drives])
+    return speeds.mean(axis=0), speeds.std(axis=0)
+
+
+def _add_band_info(drives: list[Cycle], infos: list[dict]) -> None:
+    trained = [c for c, i in zip(drives, infos, strict=True) if i["set"] == TRAINED]
+    if not trained:
+        return
+    length = float(np.mean([c.distance_km * 1000.0 for c in trained]))
+    grid = distance_grid(length)
+    mean, sd = trained_band(trained, grid, length)
+    for cycle, info in zip(drives, infos, strict=True):
+        v = speed_by_distance(cycle, grid, length)
+        info["outside_band_fraction"] = round(float(np.mean(np.abs(v - mean) > BAND_SIGMA * sd + 1e-9)), 4)
+
+
+def _standstills(cycle: Cycle) -> list[tuple[float, float]]:
+    """(position m, duration s) of each standstill after moving, the final one excluded."""
+    s = distance_m(cycle)
+    standing = cycle.speed_mps < STANDSTILL_MPS
+    out = []
+    k = int(np.argmax(~standing))  # first moving sample
+    n = len(standing)
+    while k < n:
+        if standing[k]:
+            j = k
+            while j < n and standing[j]:
+                j += 1
+            if j < n:  # not the end of the drive
+                out.append((float(s[k]), (j - k) * cycle.sample_time_s))
+            k = j
+        else:
+            k += 1
+    return out
+
+
+def _stop_places(drives: list[Cycle], length_m: float) -> list[tuple[float, float, int]]:
+    """Places where drives stood: (position, mean standing time per drive, drives that stood)."""
+    events = []
+    for d, cycle in enumerate(drives):
+        scale = length_m / max(cycle.distance_km * 1000.0, 1e-9)
+        events += [(pos * scale, dur, d) for pos, dur in _standstills(cycle)]
+    events.sort()
+    places: list[list[tuple[float, float, int]]] = []
+    for ev in events:
+        if places and ev[0] - places[-1][-1][0] < STOP_CLUSTER_M:
+            places[-1].append(ev)
+        else:
+            places.append([ev])
+    n = len(drives)
+    return [(max(e[0] for e in p), sum(e[1] for e in p) / n, len({e[2] for e in p})) for p in places]
+
+
+def average_profile(drives: list[Cycle]) -> Cycle:
+    """The representative drive of a route: speed averaged by distance (name ``route-average``).
+
+    1. Each drive's speed is resampled on a common distance grid (5 m), the drives' distances
+       scaled to their mean length, and averaged: the mean speed at each place of the route.
+    2. Averaging speeds removes the standing: a signal where some drives stop shows as a dip.
+       Places where at least half of the drives stood become stops: the speed is capped by
+       braking into and pulling away from the stop at 1.5 m/s^2, and the drive stands there.
+    3. Distance is turned into time by the trapezoidal rule (each grid step at its mean speed).
+       The standing time makes up the rest of the drives' mean duration, shared between the
+       stops in proportion to the drives' mean standing time at each; with no such stop it is
+       one standstill at the end. The trace is sampled at 1 s on that time base.
+
+    The result covers the drives' mean length and lasts their mean duration (to 1 s).
+    """
+    if not drives:
+        raise InputError("average_profile needs at least one drive")
+    dt_s = drives[0].sample_time_s
+    length = float(np.mean([c.distance_km * 1000.0 for c in drives]))
+    duration = float(np.mean([c.duration_s for c in drives]))
+    if length <= 0:
+        raise InputError("average_profile: the drives do not move")
+    grid = distance_grid(length, min(DISTANCE_GRID_M, length / 10.0))
+    v = np.mean([speed_by_distance(c, grid, length) for c in drives], axis=0)
+    v[0] = v[-1] = 0.0
+    places = [p for p in _stop_places(drives, length) if p[2] >= 0.5 * len(drives) and 0.0 < p[0] < length]
+    places = [p for p in places if 0 < int(np.argmin(np.abs(grid - p[0]))) < len(grid) - 1]
+    stop_idx = [int(np.argmin(np.abs(grid - p[0]))) for p in places]
+    for k in stop_idx:
+        v = np.minimum(v, np.sqrt(2.0 * AVERAGE_STOP_ACCEL_MPS2 * np.abs(grid - grid[k])))
+    v_mid = 0.5 * (v[1:] + v[:-1])
+    t_move = np.concatenate([[0.0], np.cumsum(np.diff(grid) / np.maximum(v_mid, 1e-6))])
+    standing = max(round(duration) - t_move[-1], 0.0)
+    waits: dict[int, float] = {}
+    for k, (_pos, wait, _count) in zip(stop_idx, places, strict=True):
+        waits[k] = waits.get(k, 0.0) + wait
+    total_wait = sum(waits.values())
+    if total_wait <= 0:  # no common stop: the standing time is spent at the end
+        waits, total_wait = {len(grid) - 1: 1.0}, 1.0
+    times, speeds, shift = [], [], 0.0
+    for k in range(len(grid)):
+        times.append(t_move[k] + shift)
+        speeds.append(v[k])
+        if k in waits:
+            shift += standing * waits[k] / total_wait
+            times.append(t_move[k] + shift)
+            speeds.append(0.0)
+    times_a, speeds_a = np.array(times), np.array(speeds)
+    keep = np.concatenate([[True], np.diff(times_a) > 1e-9])
+    t_grid = np.arange(0.0, np.floor(times_a[-1] / dt_s + 1e-9) * dt_s + dt_s / 2, dt_s)
+    v_t = np.interp(t_grid, times_a[keep], speeds_a[keep])
+    v_t[-1] = 0.0
+    grade = _mean_grade(drives, length, v_t, dt_s)
+    return Cycle.from_arrays(
+        "route-average",
+        t_grid,
+        v_t,
+        grade,
+        sample_time_s=dt_s,
+        source=f"speed averaged by distance over {len(drives)} drives",
+        metadata={"n_drives": len(drives), "length_m": round(length, 2), "stops": len(stop_idx)},
+    )
+
+
+def _mean_grade(drives: list[Cycle], length: float, v_t: np.ndarray, dt_s: float) -> np.ndarray:
+    grid = distance_grid(length)
+    grades = []
+    for c in drives:
+        s = distance_m(c) * (length / max(distance_m(c)[-1], 1e-9))
+        keep = np.concatenate([[True], np.diff(s) > 1e-9])
+        grades.append(np.interp(grid, s[keep], c.grade_pct[keep]))
+    g = np.mean(grades, axis=0)
+    s_t = np.concatenate([[0.0], np.cumsum(0.5 * (v_t[1:] + v_t[:-1]) * dt_s)])
+    return np.interp(s_t, grid, g)
