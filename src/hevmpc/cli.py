@@ -151,6 +151,28 @@ def simulate(
         typer.echo(format_summary(trajectory.summary()) + f" -> {out}")
 
 
+@app.command("run")
+def run_study(
+    out: Annotated[Path, typer.Option("--out", help="Run folder; stages already computed there are reused.")],
+    config: Annotated[
+        Path | None, typer.Option("--config", help="Study file (TOML); default study if absent.")
+    ] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="The same pipeline on a small budget.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress output.")] = False,
+) -> None:
+    """The paper's study end to end: drives, DP and lambda, NMPC data, training, evaluation, report."""
+    from hevmpc.experiments.config import load_study
+    from hevmpc.experiments.pipeline import run_stages
+    from hevmpc.experiments.stages import study_stages
+
+    study = load_study(config)
+    if quick:
+        study = study.quick_version()
+    outcomes = run_stages(study_stages(study), study, out, quiet=quiet, log=typer.echo)
+    report = out / "stages" / "report" / outcomes[-1].summary["index"]
+    typer.echo(f"report: {report}")
+
+
 def format_summary(s: dict) -> str:
     """One line for a simulation summary."""
     return (

@@ -5,7 +5,8 @@ change,
 
     J(u) = mdot_f(u Td, we) dt - s * C * Vc(SOC) * (SOC_next(u) - SOC) / LHV,
 
-over a grid of splits that respect the engine, motor and battery power limits and keep SOC_next
+over a grid of splits spanning what the engine and motor torque limits allow, that respect the
+battery power limit and keep SOC_next
 (by the model) within bounds. The model is the component maps (``model = "maps"``, the
 default: what a production ECMS calibrates on) or the control-oriented polynomials
 (``model = "polynomial"``, the NMPC's model). The equivalence factor has SOC feedback,
@@ -51,7 +52,12 @@ class EcmsPolicy(Policy):
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
             return _ENGINE_ONLY
-        u = self._u
+        # candidates span the splits the engine and motor torque limits allow
+        u_lo = max(0.0, 1.0 - obs.motor_max_torque_nm / td)
+        u_hi = min(1.0, obs.engine_max_torque_nm / td)
+        if u_lo >= u_hi:  # demand beyond engine plus motor: the most the engine can give
+            return Decision(min(max(u_hi, 0.0), 1.0))
+        u = u_lo + (u_hi - u_lo) * self._u
         te = u * td
         tm = td - te
         soc = np.full_like(u, obs.soc)
@@ -70,12 +76,7 @@ class EcmsPolicy(Policy):
             soc_next = m.soc_next(soc, pb)
         s = self.equivalence_factor(obs.soc)
         cost = fuel_gps * self._dt - s * self._capacity_as * voc * (soc_next - obs.soc) / self._lhv_jpg
-        feasible = (
-            (te <= obs.engine_max_torque_nm)
-            & (tm <= obs.motor_max_torque_nm)
-            & (pb <= self._power_limit_w)
-            & (soc_next >= self._soc_lower)
-        )
+        feasible = (pb <= self._power_limit_w) & (soc_next >= self._soc_lower)
         if not feasible.any():
             return Decision(1.0, fallback=True)
         cost = np.where(feasible, cost, np.inf)

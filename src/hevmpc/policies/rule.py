@@ -12,6 +12,8 @@ Per step, for positive demand while moving:
    while SOC is above ``assist_soc_min``.
 3. Otherwise the engine supplies everything (u = 1).
 
+The split always respects the engine's and the motor's torque limits.
+
 Braking and standstill need no decision (the plant regenerates); the rule returns u = 1 there.
 Thresholds live in ``default_strategies.toml``.
 """
@@ -42,18 +44,27 @@ class RulePolicy(Policy):
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
             return _ENGINE_ONLY
+        return Decision(self._within_limits(self._split(obs), obs))
+
+    def _split(self, obs: Observation) -> float:
         s = self.settings
+        td = obs.demand_torque_nm
         soc = obs.soc
         ev_torque = s.ev_torque_max_nm * (soc - s.ev_soc_min) / (self._soc_ref - s.ev_soc_min)
         if obs.speed_mps < self._ev_speed_mps and td < ev_torque:
-            return Decision(0.0)
+            return 0.0
         if soc <= s.assist_soc_min:
-            return _ENGINE_ONLY
+            return 1.0
         target = interp1(obs.engine_speed_radps, self._speed_grid, self._best_torque)
         target *= 1.0 + s.soc_gain * (self._soc_ref - soc)
-        if td <= target:
-            return _ENGINE_ONLY
-        return Decision(max(0.0, target / td))
+        return 1.0 if td <= target else target / td
+
+    @staticmethod
+    def _within_limits(u: float, obs: Observation) -> float:
+        """Within the motor's torque (u >= 1 - Tm_max / Td) and the engine's (u <= Te_max / Td)."""
+        td = obs.demand_torque_nm
+        u = max(u, 1.0 - obs.motor_max_torque_nm / td)
+        return min(max(u, 0.0), 1.0, obs.engine_max_torque_nm / td)
 
     def describe(self) -> dict[str, object]:
         return {"name": self.name, **self.settings.model_dump()}

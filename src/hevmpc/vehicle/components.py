@@ -26,6 +26,7 @@ from hevmpc.vehicle.params import Battery, Engine, Motor
 
 RPM_TO_RADPS = 2.0 * np.pi / 60.0
 UG_TO_G = 1e-6
+_BISECTION_STEPS = 40
 
 FloatArray = NDArray[np.float64]
 
@@ -134,6 +135,20 @@ class MotorMap:
         """Battery power over the torque grid at each given speed: shape (len(speed), n_torque)."""
         s = np.atleast_1d(np.asarray(speed_radps, dtype=float))
         return np.stack([np.interp(s, self.speed_radps, col) for col in self.battery_power_w.T], axis=1)
+
+    def max_torque_within_power(self, power_w: float, speed_radps: Any) -> FloatArray:
+        """Largest motoring torque at each speed whose electrical power stays within ``power_w``
+        (and within the torque limit), by bisection on the map (power rises with torque)."""
+        s = np.asarray(speed_radps, dtype=float)
+        hi = self.max_motor_torque(s)
+        lo = np.zeros_like(hi)
+        inside = self.power(hi, s) <= power_w
+        for _ in range(_BISECTION_STEPS):
+            mid = 0.5 * (lo + hi)
+            ok = self.power(mid, s) <= power_w
+            lo = np.where(ok, mid, lo)
+            hi = np.where(ok, hi, mid)
+        return np.where(inside, self.max_motor_torque(s), lo)
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,7 @@ class DriveDemand:
     moving: NDArray[np.bool_]
     engine_max_torque_nm: FloatArray
     motor_max_torque_nm: FloatArray
+    """The motor's torque limit, lowered where the battery power limit binds first."""
     motor_max_generator_torque_nm: FloatArray
 
     @property
@@ -113,10 +114,10 @@ class Vehicle:
             air_density_kgpm3=c.air_density_kgpm3,
             gravity_mps2=c.gravity_mps2,
         )
-        gear = self.gear_of_speed(speed)
+        wheel_torque = force * c.wheel_radius_m
+        gear = self._kickdown(self.gear_of_speed(speed), speed, wheel_torque, moving)
         ratios = np.asarray(d.overall_gear_ratios)
         ratio = np.where(moving, ratios[np.maximum(gear, 1) - 1], ratios[0])
-        wheel_torque = force * c.wheel_radius_m
         demand = np.where(moving, shaft_torque_nm(wheel_torque, ratio, d.efficiency), 0.0)
         motor_speed = np.where(moving, speed / c.wheel_radius_m * ratio, 0.0)
         engine_speed = np.where(moving, np.maximum(motor_speed, self.engine.idle_speed_radps), 0.0)
@@ -131,9 +132,49 @@ class Vehicle:
             engine_speed_radps=engine_speed,
             moving=moving,
             engine_max_torque_nm=np.where(moving, self.engine.max_torque(engine_speed), 0.0),
-            motor_max_torque_nm=np.where(moving, self.motor.max_motor_torque(motor_speed), 0.0),
+            motor_max_torque_nm=np.where(
+                moving,
+                self.motor.max_torque_within_power(self.params.battery.power_limit_w, motor_speed),
+                0.0,
+            ),
             motor_max_generator_torque_nm=np.where(moving, self.motor.max_generator_torque(motor_speed), 0.0),
         )
+
+    def _kickdown(
+        self, gear: NDArray[np.int_], speed: FloatArray, wheel_torque: FloatArray, moving: NDArray[np.bool_]
+    ) -> NDArray[np.int_]:
+        """Downshift where the scheduled gear cannot deliver the demand, as an automatic
+        transmission's kick-down does: the highest lower gear whose engine-plus-motor torque
+        (the motor within the battery power limit) covers it and whose shaft speed stays within
+        both maps; where none does, the gear with the largest capability."""
+        c = self.params.chassis
+        d = self.params.driveline
+        ratios = np.asarray(d.overall_gear_ratios)
+        max_speed = min(self.engine.speed_radps[-1], self.motor.speed_radps[-1])
+        capability, required, fits = [], [], []
+        for ratio in ratios:
+            shaft = speed / c.wheel_radius_m * ratio
+            engine = self.engine.max_torque(np.maximum(shaft, self.engine.idle_speed_radps))
+            motor = self.motor.max_torque_within_power(self.params.battery.power_limit_w, shaft)
+            capability.append(engine + motor)
+            required.append(shaft_torque_nm(wheel_torque, ratio, d.efficiency))
+            fits.append(shaft <= max_speed)
+        cap, req, ok = np.array(capability), np.array(required), np.array(fits)
+        short = moving & (wheel_torque > 0)
+        scheduled = np.maximum(gear, 1) - 1
+        k = np.arange(len(gear))
+        short &= req[scheduled, k] > cap[scheduled, k]
+        result = gear.copy()
+        for step in np.flatnonzero(short):
+            feasible = [
+                g for g in range(scheduled[step], -1, -1) if ok[g, step] and req[g, step] <= cap[g, step]
+            ]
+            if feasible:
+                result[step] = feasible[0] + 1
+            else:
+                allowed = [g for g in range(scheduled[step] + 1) if ok[g, step]] or [scheduled[step]]
+                result[step] = max(allowed, key=lambda g: cap[g, step] - req[g, step]) + 1
+        return result
 
 
 @functools.cache

@@ -1,0 +1,117 @@
+"""Typed study configuration: every setting of `hevmpc run`.
+
+The values live in ``default_study.toml`` only; here is their shape, checked on load."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hevmpc.errors import InputError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DrivesConfig(_Section):
+    route: str
+    """Built-in route name or route file."""
+    n_drives: int = Field(ge=2)
+    """Number of drives, trained and untrained together."""
+    untrained_fraction: float = Field(gt=0, lt=1)
+    """Share of drives drawn from the shifted (untrained) conditions."""
+    seed: int
+
+
+class DpConfig(_Section):
+    soc_points: int = Field(ge=11)
+    split_points: int = Field(ge=3)
+    lambda_form: Literal["quadratic", "quadratic_linear"]
+    """The fit the NMPC uses."""
+
+
+class NmpcConfig(_Section):
+    horizon: int = Field(ge=1, le=60)
+
+
+class CollectConfig(_Section):
+    soc0: list[float]
+    """Initial SOCs of the closed-loop NMPC runs over the trained drives."""
+    min_samples: int = Field(ge=1)
+    workers: int = Field(ge=1)
+    seed: int
+
+
+class TrainConfig(_Section):
+    quick: bool
+    """Small structure search and few epochs."""
+    seed: int
+
+
+class EvaluateConfig(_Section):
+    strategies: list[Literal["rule", "ecms", "nmpc", "dnn", "dp"]]
+    standard_cycles: list[str]
+    soc0: float
+
+
+class QuickConfig(_Section):
+    n_drives: int
+    dp_soc_points: int
+    dp_split_points: int
+    collect_soc0: list[float]
+    collect_min_samples: int
+    train_quick: bool
+    standard_cycles: list[str]
+
+
+class StudyConfig(_Section):
+    drives: DrivesConfig
+    dp: DpConfig
+    nmpc: NmpcConfig
+    collect: CollectConfig
+    train: TrainConfig
+    evaluate: EvaluateConfig
+    quick: QuickConfig
+
+    def quick_version(self) -> StudyConfig:
+        """The same study on the ``[quick]`` budget."""
+        q = self.quick
+        return self.model_copy(
+            update={
+                "drives": self.drives.model_copy(update={"n_drives": q.n_drives}),
+                "dp": self.dp.model_copy(
+                    update={"soc_points": q.dp_soc_points, "split_points": q.dp_split_points}
+                ),
+                "collect": self.collect.model_copy(
+                    update={"soc0": q.collect_soc0, "min_samples": q.collect_min_samples}
+                ),
+                "train": self.train.model_copy(update={"quick": q.train_quick}),
+                "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),
+            }
+        )
+
+
+def load_study(path: str | Path | None = None) -> StudyConfig:
+    if path is None:
+        text = resources.files("hevmpc.experiments").joinpath("default_study.toml").read_text()
+        source = "default_study.toml"
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise InputError(f"{source}: cannot read study file ({exc.strerror})") from None
+    try:
+        return StudyConfig.model_validate(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(f"{source}: {where}: {msg}") from None

@@ -1,0 +1,82 @@
+"""Evaluation: every strategy on every drive and standard cycle, through the one simulator.
+
+Each (cycle, strategy) run is a job; jobs run in worker processes (strategies are built inside
+the worker: CasADi solvers do not pickle). Every trace is kept as Parquet for the report's
+figures; the summaries go to ``results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.policies import make_policy
+from hevmpc.sim.simulator import simulate
+from hevmpc.vehicle.vehicle import Vehicle
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    cycle: Cycle
+    drive_set: str
+    """``trained``, ``untrained`` or ``standard``."""
+    strategy: str
+    soc0: float
+    horizon: int
+    lambda_file: str | None
+    policy_dir: str | None
+    trace_dir: str
+
+
+def policy_options(job: EvalJob) -> dict[str, object]:
+    if job.strategy == "dp":
+        return {"cycle": job.cycle, "soc0": job.soc0}
+    if job.strategy == "nmpc":
+        return {"horizon": job.horizon, "lambda_file": job.lambda_file}
+    if job.strategy == "dnn":
+        return {"horizon": job.horizon, "policy_dir": job.policy_dir}
+    return {}
+
+
+def run_job(job: EvalJob) -> dict[str, Any]:
+    vehicle = Vehicle.default()
+    policy = make_policy(job.strategy, vehicle, **policy_options(job))
+    trajectory = simulate(job.cycle, policy, soc0=job.soc0, horizon=job.horizon)
+    summary = trajectory.summary()
+    summary["set"] = job.drive_set
+    name = f"{job.cycle.name}__{job.strategy}.parquet"
+    trajectory.to_dataframe().to_parquet(Path(job.trace_dir) / name, index=False)
+    summary["trace"] = name
+    return summary
+
+
+def run_jobs(jobs: list[EvalJob], *, workers: int, progress: bool) -> list[dict[str, Any]]:
+    """Run jobs in parallel; results in job order. Heavy jobs (dp, nmpc) are started first."""
+    from hevmpc.progress import progress_iter
+
+    weight = {"dp": 0, "nmpc": 1}
+    order = sorted(range(len(jobs)), key=lambda i: weight.get(jobs[i].strategy, 2))
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    workers = max(1, min(workers, os.cpu_count() or 1, len(jobs)))
+    if workers == 1:
+        for i in progress_iter(order, total=len(jobs), label="evaluate", enabled=progress):
+            results[i] = run_job(jobs[i])
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(run_job, jobs[i]): i for i in order}
+            from concurrent.futures import as_completed
+
+            for future in progress_iter(
+                as_completed(futures), total=len(jobs), label="evaluate", enabled=progress
+            ):
+                results[futures[future]] = future.result()
+    return [r for r in results if r is not None]
+
+
+def write_results(path: Path, results: list[dict[str, Any]]) -> None:
+    path.write_text(json.dumps(results, indent=2) + "\n")

@@ -1,0 +1,142 @@
+"""Stages cached by content: a rerun recomputes only what changed.
+
+A stage is a function that writes into its own folder, ``OUT/stages/NAME``. Its key is the hash
+of the part of the study configuration it reads, the keys of the stages it depends on and the
+code version (a hash of the package's source and data files). A stage whose ``stage.json``
+holds the current key is reused; otherwise it runs into a temporary folder that replaces the old
+one only when it succeeded, so a failed stage leaves every earlier result intact.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from hevmpc import __version__
+from hevmpc.errors import InputError
+from hevmpc.experiments.config import StudyConfig
+
+RUN_MARKER = "run.json"
+_CODE_SUFFIXES = (".py", ".toml", ".csv", ".json", ".xml")
+
+
+@functools.cache
+def code_version() -> str:
+    """Hash of every source and data file of the installed package."""
+    digest = hashlib.sha256()
+    root = Path(str(resources.files("hevmpc")))
+    for path in sorted(root.rglob("*")):
+        if path.suffix in _CODE_SUFFIXES and "__pycache__" not in path.parts:
+            digest.update(str(path.relative_to(root)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+@dataclass
+class StageContext:
+    """What a stage sees: its config, its output folder, its inputs' folders, a reporter."""
+
+    config: StudyConfig
+    out_dir: Path
+    inputs: dict[str, Path]
+    quiet: bool = False
+    log: Callable[[str], None] = print
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    depends: tuple[str, ...]
+    settings: Callable[[StudyConfig], Any]
+    """The part of the configuration the stage reads (anything JSON-serialisable)."""
+    run: Callable[[StageContext], dict[str, Any]]
+    """Writes into ``ctx.out_dir``; returns a small JSON summary kept in ``stage.json``."""
+    description: str = ""
+
+
+@dataclass
+class StageOutcome:
+    name: str
+    key: str
+    cached: bool
+    seconds: float
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def stage_key(stage: Stage, config: StudyConfig, upstream: dict[str, str]) -> str:
+    payload = {
+        "stage": stage.name,
+        "settings": stage.settings(config),
+        "inputs": {name: upstream[name] for name in stage.depends},
+        "code": code_version(),
+    }
+    text = json.dumps(payload, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def prepare_run_dir(out: Path) -> None:
+    """A run folder is reused (its stages are keyed); any other existing folder is refused."""
+    if out.exists() and not (out / RUN_MARKER).exists():
+        if not out.is_dir() or any(out.iterdir()):
+            raise InputError(f"{out}: exists and is not a hevmpc run folder (choose another --out)")
+    (out / "stages").mkdir(parents=True, exist_ok=True)
+    (out / RUN_MARKER).write_text(json.dumps({"hevmpc": __version__}) + "\n")
+
+
+def run_stages(
+    stages: list[Stage],
+    config: StudyConfig,
+    out: Path,
+    *,
+    quiet: bool = False,
+    log: Callable[[str], None] = print,
+) -> list[StageOutcome]:
+    prepare_run_dir(out)
+    keys: dict[str, str] = {}
+    outcomes = []
+    for i, stage in enumerate(stages, start=1):
+        key = stage_key(stage, config, keys)
+        keys[stage.name] = key
+        final = out / "stages" / stage.name
+        marker = final / "stage.json"
+        if marker.exists() and json.loads(marker.read_text()).get("key") == key:
+            summary = json.loads(marker.read_text()).get("summary", {})
+            outcomes.append(StageOutcome(stage.name, key, True, 0.0, summary))
+            if not quiet:
+                log(f"[{i}/{len(stages)}] {stage.name}: up to date")
+            continue
+        if not quiet:
+            log(f"[{i}/{len(stages)}] {stage.name}: {stage.description or 'running'} ...")
+        tmp = Path(tempfile.mkdtemp(prefix=f".{stage.name}.tmp-", dir=out / "stages"))
+        t0 = time.perf_counter()
+        try:
+            ctx = StageContext(
+                config=config,
+                out_dir=tmp,
+                inputs={name: out / "stages" / name for name in stage.depends},
+                quiet=quiet,
+                log=log,
+            )
+            summary = stage.run(ctx)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        seconds = time.perf_counter() - t0
+        record = {"key": key, "stage": stage.name, "seconds": seconds, "summary": summary}
+        (tmp / "stage.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+        outcomes.append(StageOutcome(stage.name, key, False, seconds, summary))
+        if not quiet:
+            log(f"[{i}/{len(stages)}] {stage.name}: done in {seconds:.1f} s")
+    return outcomes
