@@ -1,0 +1,109 @@
+"""Parity of an exported policy with the Python network: C through gcc and ctypes, ONNX through
+onnxruntime, on random inputs drawn uniformly within the policy's input_ranges."""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hevmpc.learn.network import Network
+
+FloatArray = NDArray[np.float64]
+
+C_TOLERANCE = 1e-9
+ONNX_TOLERANCE = 1e-5
+PARITY_SAMPLES = 1000
+GCC_FLAGS = ("-std=c99", "-O2", "-shared", "-fPIC", "-Wall", "-Wextra", "-pedantic", "-Werror")
+
+
+def random_inputs(network: Network, n: int, rng: np.random.Generator) -> FloatArray:
+    lo, hi = network.input_ranges[:, 0], network.input_ranges[:, 1]
+    return lo + (hi - lo) * rng.random((n, network.n_inputs))
+
+
+def compiler() -> str | None:
+    return shutil.which("gcc")
+
+
+def compile_c(source_dir: Path, build_dir: Path, name: str = "libhevmpc_policy.so") -> Path:
+    """Build the exported C into a shared library with gcc (C99, libm only)."""
+    gcc = compiler()
+    if gcc is None:
+        raise RuntimeError("gcc not found")
+    library = build_dir / name
+    command = [gcc, *GCC_FLAGS, "-o", str(library), str(source_dir / "hevmpc_policy.c"), "-lm"]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"gcc failed ({' '.join(command)}):\n{done.stderr}")
+    return library
+
+
+class CPolicy:
+    """``hevmpc_policy_eval`` of a compiled library, called through ctypes."""
+
+    def __init__(self, library: Path, n_in: int, n_out: int) -> None:
+        self._lib = ctypes.CDLL(str(library))
+        self.eval = self._lib.hevmpc_policy_eval
+        self.eval.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
+        self.eval.restype = None
+        self.n_in, self.n_out = n_in, n_out
+        self.in_buffer = (ctypes.c_double * n_in)()
+        self.out_buffer = (ctypes.c_double * n_out)()
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        rows = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        out = np.empty((rows.shape[0], self.n_out))
+        for k, row in enumerate(rows):
+            self.in_buffer[:] = row.tolist()
+            self.eval(self.in_buffer, self.out_buffer)
+            out[k] = self.out_buffer[:]
+        return out
+
+
+def onnx_runner(path: Path) -> Callable[[FloatArray], FloatArray]:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
+
+    def run(x: FloatArray) -> FloatArray:
+        rows = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        return np.asarray(session.run(None, {name: rows})[0], dtype=np.float64)
+
+    return run
+
+
+def _report(reference: FloatArray, other: FloatArray, tolerance: float, how: str) -> dict[str, Any]:
+    error = float(np.max(np.abs(reference - other)))
+    return {
+        "samples": int(reference.shape[0]),
+        "max_abs_error": error,
+        "tolerance": tolerance,
+        "passed": bool(error <= tolerance),
+        "checked_with": how,
+    }
+
+
+def check_c(
+    network: Network, source_dir: Path, build_dir: Path, n: int = PARITY_SAMPLES, seed: int = 0
+) -> dict[str, Any]:
+    library = compile_c(source_dir, build_dir)
+    x = random_inputs(network, n, np.random.default_rng(seed))
+    c_out = CPolicy(library, network.n_inputs, network.horizon)(x)
+    return _report(network.forward(x), c_out, C_TOLERANCE, "gcc " + " ".join(GCC_FLAGS) + " -lm, ctypes")
+
+
+def check_onnx(network: Network, path: Path, n: int = PARITY_SAMPLES, seed: int = 0) -> dict[str, Any]:
+    import onnxruntime as ort
+
+    x = random_inputs(network, n, np.random.default_rng(seed))
+    return _report(network.forward(x), onnx_runner(path)(x), ONNX_TOLERANCE, f"onnxruntime {ort.__version__}")

@@ -1,0 +1,185 @@
+"""Typed, validated training settings read from ``default_train.toml`` (and a user's --config)."""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hevmpc.errors import InputError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SplitSettings(_Frozen):
+    validation_fraction: float = Field(gt=0.0, lt=1.0)
+    """Share of the drives held out for early stopping and the choice of structure."""
+    test_fraction: float = Field(gt=0.0, lt=1.0)
+    """Share of the drives held out for the final error, never seen while training."""
+
+
+class StructureSettings(_Frozen):
+    initial_hidden: tuple[int, ...] = Field(min_length=1)
+    """Neurons of the hidden layers of the first structure (paper: {5, 5, 3})."""
+    growth_step: tuple[int, ...] = Field(min_length=1)
+    """Neurons added to each hidden layer per growth step."""
+    max_growth: int = Field(ge=0)
+    """How many times the structure grows (paper: 4, so 5 structures)."""
+    trainings_per_structure: int = Field(ge=1)
+    """Independent trainings (fresh initial weights) per structure; the best by validation counts."""
+    stop_when_no_improvement: bool
+    """Stop growing once a structure's best validation error does not beat the best so far."""
+
+    @model_validator(mode="after")
+    def _same_depth(self) -> StructureSettings:
+        if len(self.initial_hidden) != len(self.growth_step):
+            raise ValueError("initial_hidden and growth_step need one entry per hidden layer")
+        if min(self.initial_hidden) < 1 or min(self.growth_step) < 0:
+            raise ValueError("initial_hidden needs >= 1 neuron and growth_step >= 0 per layer")
+        return self
+
+    def structures(self) -> list[tuple[int, ...]]:
+        """The hidden-layer sizes visited: initial + j * step for j = 0 .. max_growth."""
+        return [
+            tuple(n + j * s for n, s in zip(self.initial_hidden, self.growth_step, strict=True))
+            for j in range(self.max_growth + 1)
+        ]
+
+
+class LmSettings(_Frozen):
+    mu_initial: float = Field(gt=0.0)
+    """Initial damping mu of (J'J + mu I) dx = J'e."""
+    mu_increase: float = Field(gt=1.0)
+    """Factor on mu after a step that does not lower the training error."""
+    mu_decrease: float = Field(gt=0.0, lt=1.0)
+    """Factor on mu after a step that does."""
+    mu_max: float = Field(gt=0.0)
+    """Training stops when mu exceeds this."""
+    patience: int = Field(ge=1)
+    """Epochs without a new best validation error before stopping (MATLAB's max_fail)."""
+    min_gradient: float = Field(ge=0.0)
+    """Training stops when the gradient's norm falls below this."""
+    chunk_rows: int = Field(ge=1)
+    """Samples per Jacobian block; memory is chunk_rows x horizon x parameters doubles."""
+
+
+class AdamSettings(_Frozen):
+    learning_rate: float = Field(gt=0.0)
+    batch_size: int = Field(ge=1)
+    patience: int = Field(ge=1)
+    """Epochs without a new best validation error before stopping."""
+
+
+class TrainingSettings(_Frozen):
+    optimizer: Literal["lm", "adam"]
+    """Levenberg-Marquardt (the paper's) or Adam."""
+    max_epochs: int = Field(ge=1)
+    """Upper bound on epochs per training (an LM epoch is one accepted step on all the data)."""
+    seed: int = Field(ge=0)
+    """Root of every random choice: the split and each training's initial weights and batches."""
+    threads: int = Field(ge=1)
+    """torch intra-op threads while training (restored afterwards). The matrices are small: on a
+    busy 2-core machine one thread ran 20x faster than two, whose workers spin and contend."""
+    lm: LmSettings
+    adam: AdamSettings
+
+
+class PolicySettings(_Frozen):
+    ood_margin: float = Field(ge=0.0)
+    """Inputs outside input_ranges widened by this share of each range fall back to the rule."""
+
+
+class QuickSettings(_Frozen):
+    max_epochs: int = Field(ge=1)
+    max_growth: int = Field(ge=0)
+    trainings_per_structure: int = Field(ge=1)
+    max_train_samples: int = Field(ge=1)
+    """Training rows kept (evenly spaced) under --quick."""
+
+
+class TrainConfig(_Frozen):
+    split: SplitSettings
+    structure: StructureSettings
+    training: TrainingSettings
+    policy: PolicySettings
+    quick: QuickSettings
+    max_train_samples: int | None = None
+    """Training rows kept (evenly spaced); None keeps all. Set by --quick."""
+
+    @model_validator(mode="after")
+    def _fractions(self) -> TrainConfig:
+        if self.split.validation_fraction + self.split.test_fraction >= 1.0:
+            raise ValueError("split: validation_fraction + test_fraction must be below 1")
+        return self
+
+    def quick_variant(self) -> TrainConfig:
+        """The same procedure on the --quick budget."""
+        q = self.quick
+        return self.model_copy(
+            update={
+                "training": self.training.model_copy(update={"max_epochs": q.max_epochs}),
+                "structure": self.structure.model_copy(
+                    update={
+                        "max_growth": min(q.max_growth, self.structure.max_growth),
+                        "trainings_per_structure": q.trainings_per_structure,
+                    }
+                ),
+                "max_train_samples": q.max_train_samples,
+            }
+        )
+
+    def with_seed(self, seed: int) -> TrainConfig:
+        return self.model_copy(update={"training": self.training.model_copy(update={"seed": seed})})
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _parse(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+
+
+def _validate(data: dict[str, Any], source: str) -> TrainConfig:
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(f"{source}: {where}: {msg}") from None
+
+
+@functools.cache
+def _default_data() -> dict[str, Any]:
+    text = resources.files("hevmpc.learn").joinpath("default_train.toml").read_text()
+    return _parse(text, "default_train.toml")
+
+
+def default_train_config() -> TrainConfig:
+    return _validate(_default_data(), "default_train.toml")
+
+
+def load_train_config(path: str | Path | None = None) -> TrainConfig:
+    """The defaults, with a user's TOML file merged over them (only changed keys needed)."""
+    if path is None:
+        return default_train_config()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: config file does not exist")
+    return _validate(_merge(_default_data(), _parse(path.read_text(), str(path))), str(path))

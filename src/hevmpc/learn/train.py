@@ -1,0 +1,234 @@
+"""The paper's training procedure (Section III-A, Table I) and the POLICY_DIR it produces.
+
+1. Split the drives into train / validation / test (``split_by_drive``).
+2. Normalise inputs and outputs onto [-1, 1] by the training rows' ranges (MATLAB mapminmax).
+3. For each structure (``StructureSettings.structures``: {5,5,3} grown by {+5,+5,+3} up to four
+   times), run ``trainings_per_structure`` trainings from fresh weights; keep the best by
+   validation error. The structure whose best training has the lowest validation error wins.
+4. Report the test error of the winner, which took no part in any choice.
+
+Randomness: one ``numpy.random.SeedSequence`` per purpose, keyed by position, from the one seed:
+``(seed, spawn_key=(0,))`` shuffles the drives, ``(seed, spawn_key=(1, j, r))`` seeds training
+``r`` of structure ``j``. The same seed gives the same policy; adding structures does not change
+the trainings that were there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hevmpc.learn.config import TrainConfig
+from hevmpc.learn.dataset import Dataset, Split, split_by_drive
+from hevmpc.learn.network import Network, minmax_normalisation
+
+FloatArray = NDArray[np.float64]
+
+
+def _seed(seed: int, *key: int) -> int:
+    sequence = np.random.SeedSequence(seed, spawn_key=key)
+    return int(sequence.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def subsample(rows: NDArray[np.int64], limit: int | None) -> NDArray[np.int64]:
+    """At most ``limit`` rows, evenly spaced (keeps every drive represented)."""
+    if limit is None or rows.size <= limit:
+        return rows
+    return rows[np.linspace(0, rows.size - 1, limit).round().astype(np.int64)]
+
+
+@dataclass
+class TrainResult:
+    network: Network
+    split: Split
+    structure_search: list[dict[str, Any]]
+    errors: dict[str, float]
+    curves: dict[str, list[float]]
+    """Learning curves of the chosen training (MSE in u units per epoch)."""
+    test_errors: FloatArray
+    """(n_test, horizon) network output minus NMPC label on the test drives (paper Eq. 11)."""
+
+    @property
+    def best_epoch(self) -> int:
+        """Epoch of the chosen training's lowest validation error (the parameters kept)."""
+        return int(np.argmin(self.curves["validation"]))
+
+
+def training_budget(config: TrainConfig) -> int:
+    """Upper bound on epochs over the whole search, for a progress bar."""
+    s = config.structure
+    return len(s.structures()) * s.trainings_per_structure * config.training.max_epochs
+
+
+def train_policy(
+    dataset: Dataset,
+    config: TrainConfig,
+    *,
+    on_epoch: Callable[[int], None] | None = None,
+) -> TrainResult:
+    """Search the structures, train, and return the chosen network with its report.
+
+    ``on_epoch(n)`` is called with the number of epochs just done (for a progress bar).
+    """
+    from hevmpc.learn.training import torch_threads
+
+    with torch_threads(config.training.threads):
+        return _train_policy(dataset, config, on_epoch)
+
+
+def _train_policy(
+    dataset: Dataset, config: TrainConfig, on_epoch: Callable[[int], None] | None
+) -> TrainResult:
+    from hevmpc.learn.training import Problem, train_one
+
+    seed = config.training.seed
+    split = split_by_drive(
+        dataset,
+        config.split.validation_fraction,
+        config.split.test_fraction,
+        np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0,))),
+    )
+    train_rows = subsample(split.train, config.max_train_samples)
+    x_train, y_train = dataset.subset(train_rows)
+    x_center, x_gain = minmax_normalisation(x_train)
+    y_center, y_gain = minmax_normalisation(y_train)
+
+    def normalise(rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+        x, y = dataset.subset(rows)
+        return (x - x_center) * x_gain, (y - y_center) * y_gain
+
+    problem = Problem.from_numpy(
+        normalise(train_rows), normalise(split.validation), 1.0 / y_gain, normalise(split.test)
+    )
+    t = config.training
+    structure_search: list[dict[str, Any]] = []
+    best_run = None
+    for j, hidden in enumerate(config.structure.structures()):
+        runs = []
+        for r in range(config.structure.trainings_per_structure):
+            done = 0
+
+            def tick() -> None:
+                nonlocal done
+                done += 1
+                if on_epoch:
+                    on_epoch(1)
+
+            run = train_one(
+                t.optimizer,
+                [dataset.inputs.shape[1], *hidden, dataset.horizon],
+                problem,
+                t.lm,
+                t.adam,
+                t.max_epochs,
+                _seed(seed, 1, j, r),
+                tick,
+            )
+            if on_epoch and t.max_epochs > done:
+                on_epoch(t.max_epochs - done)  # early stop: the bar skips the unused epochs
+            runs.append(run)
+        chosen_index = min(range(len(runs)), key=lambda i: runs[i].validation_mse)
+        chosen = runs[chosen_index]
+        structure_search.append(
+            {
+                "hidden_layers": list(hidden),
+                "parameters": chosen.layout.n_params,
+                "best_validation_mse": chosen.validation_mse,
+                "best_training": chosen_index,
+                "trainings": [
+                    {
+                        "seed_key": [1, j, r],
+                        "epochs": run.epochs,
+                        "best_epoch": run.best_epoch,
+                        "stop_reason": run.stop_reason,
+                        "train_mse": run.train_mse,
+                        "validation_mse": run.validation_mse,
+                        "seconds": round(run.seconds, 3),
+                    }
+                    for r, run in enumerate(runs)
+                ],
+            }
+        )
+        improved = best_run is None or chosen.validation_mse < best_run.validation_mse
+        if improved:
+            best_run = chosen
+        elif config.structure.stop_when_no_improvement:
+            break
+    assert best_run is not None
+    weights, biases = best_run.layout.to_numpy(best_run.theta)
+    x_all = dataset.inputs
+    network = Network(
+        features=dataset.features,
+        horizon=dataset.horizon,
+        weights=tuple(weights),
+        biases=tuple(biases),
+        x_center=x_center,
+        x_gain=x_gain,
+        y_center=y_center,
+        y_gain=y_gain,
+        input_ranges=np.stack([x_all[train_rows].min(axis=0), x_all[train_rows].max(axis=0)], axis=1),
+    )
+    errors: dict[str, float] = {}
+    for name, rows in (("train", train_rows), ("validation", split.validation), ("test", split.test)):
+        x, y = dataset.subset(rows)
+        e = network.forward(x) - y
+        errors[f"{name}_mse"] = float(np.mean(e * e))
+        errors[f"{name}_rmse"] = float(np.sqrt(np.mean(e * e)))
+        errors[f"{name}_mae"] = float(np.mean(np.abs(e)))
+        errors[f"{name}_u0_mae"] = float(np.mean(np.abs(e[:, 0])))
+    mean_prediction = y_train.mean(axis=0)
+    for name, rows in (("validation", split.validation), ("test", split.test)):
+        _, y = dataset.subset(rows)
+        errors[f"{name}_mse_mean_predictor"] = float(np.mean((y - mean_prediction) ** 2))
+    x_test, y_test = dataset.subset(split.test)
+    return TrainResult(
+        network=network,
+        split=split,
+        structure_search=structure_search,
+        errors=errors,
+        curves=best_run.curves,
+        test_errors=network.forward(x_test) - y_test,
+    )
+
+
+def policy_info(dataset: Dataset, config: TrainConfig, result: TrainResult) -> dict[str, Any]:
+    """Everything policy.json says beyond the network itself."""
+    from hevmpc import __version__
+
+    split = result.split
+    return {
+        "ood_margin": config.policy.ood_margin,
+        "training_data": {
+            "path": str(dataset.path),
+            "hash": dataset.hash,
+            "content_sha256": dataset.content_hash,
+            "samples": dataset.n_samples,
+            "rows_total": dataset.rows_total,
+            "drives": split.drives,
+            "rows": {
+                "train": int(subsample(split.train, config.max_train_samples).size),
+                "validation": int(split.validation.size),
+                "test": int(split.test.size),
+            },
+            "code_version": dataset.meta.get("code_version"),
+        },
+        "hyperparameters": config.model_dump(mode="json"),
+        "errors": result.errors,
+        "structure_search": result.structure_search,
+        "code_version": __version__,
+    }
+
+
+def write_policy(directory: Path, dataset: Dataset, config: TrainConfig, result: TrainResult) -> None:
+    """Weights, policy.json and the figures into an existing (temporary) folder."""
+    from hevmpc.learn.figures import error_histogram, learning_curves, structure_search_plot
+
+    replace(result.network, info=policy_info(dataset, config, result)).save(directory)
+    error_histogram(result.test_errors, directory / "error_histogram.png")
+    learning_curves(result.curves, result.best_epoch, directory / "learning_curves.png")
+    structure_search_plot(result.structure_search, directory / "structure_search.png")

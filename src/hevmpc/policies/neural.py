@@ -1,0 +1,215 @@
+"""DNN-MPC: the trained network that imitates the NMPC (paper Section III), with a safety layer.
+
+Per step, for positive demand while moving:
+
+1. The feature vector is built from the observation in policy.json's order (SOC, previewed
+   accelerations, ...).
+2. Out-of-distribution guard: a feature outside the training data's ``input_ranges`` widened by
+   ``ood_margin`` of each range's width (policy.json, default 10 %) means the network would
+   extrapolate; the rule (``RulePolicy``) decides instead and the step counts as a fallback.
+3. The network's u(k) (the first of its N outputs; the rest is the plan the NMPC would follow),
+   evaluated in NumPy with the normalisation folded into the first and last layer.
+4. Safety layer: clip to [0, 1]; keep the engine and motor within their torque limits
+   (u <= Te_max / Td, u >= 1 - Tm_max / Td); then, if the battery power by the control-oriented
+   model (paper Eq. 2b) exceeds its limit or the next SOC by Eq. 3 leaves [soc_lower, soc_upper],
+   move u towards the limit that relieves it, by bisection, to the nearest admissible split.
+
+Braking and standstill need no decision (the plant regenerates or idles): u = 1 without calling
+the network, as the rule does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hevmpc.errors import InputError
+from hevmpc.learn.features import FeatureExtractor
+from hevmpc.learn.network import Network
+from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.rule import RulePolicy
+from hevmpc.vehicle.vehicle import Vehicle
+
+_ENGINE_ONLY = Decision(1.0)
+DEFAULT_OOD_MARGIN = 0.1
+_BISECTION_STEPS = 50
+_SOC_GRID_POINTS = 201
+_SOC_STEP_SAFETY = 1.5
+"""Factor on the largest one-step SOC change at the power limit, for the interior fast path."""
+
+
+class NeuralPolicy(Policy):
+    name = "dnn"
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        policy_dir: str | Path | None = None,
+        horizon: int | None = None,
+        ood_margin: float | None = None,
+        fallback: Policy | None = None,
+    ) -> None:
+        super().__init__(vehicle)
+        if policy_dir is None:
+            raise InputError("strategy dnn needs a trained policy folder (--policy DIR)")
+        self.policy_dir = Path(policy_dir)
+        self.network = Network.load(self.policy_dir)
+        self.features = FeatureExtractor(self.network.features)
+        if horizon is not None and horizon < self.features.preview_length:
+            raise InputError(
+                f"--horizon {horizon}: the policy in {self.policy_dir} reads a preview of "
+                f"{self.features.preview_length} steps"
+            )
+        margin = self.network.info.get("ood_margin", DEFAULT_OOD_MARGIN) if ood_margin is None else ood_margin
+        if not margin >= 0:
+            raise InputError(f"ood_margin {margin}: must be non-negative")
+        self.ood_margin = float(margin)
+        lo, hi = self.network.widened_ranges(self.ood_margin)
+        self._lo, self._hi = lo.tolist(), hi.tolist()
+        self._fallback = fallback or RulePolicy(vehicle)
+        self._build_fast_path()
+        self._build_battery_model()
+        self.fallbacks = 0
+        """Steps decided by the rule because an input was out of range (since the last reset)."""
+        self.projections = 0
+        """Steps where the safety layer moved u for the battery's power or SOC bounds."""
+
+    # -- network ---------------------------------------------------------------------------------
+
+    def _build_fast_path(self) -> None:
+        """Folded layers with the bias as an extra column, so one layer is one dot and one tanh."""
+        weights, biases = self.network.folded()
+        n_in = self.network.n_inputs
+        self._x_buffer = np.ones(n_in + 1)
+        self._x = self._x_buffer[:n_in]
+        self._hidden: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        previous = self._x_buffer
+        for w, b in zip(weights[:-1], biases[:-1], strict=True):
+            buffer = np.ones(w.shape[0] + 1)
+            self._hidden.append((np.ascontiguousarray(np.column_stack([w, b])), previous, buffer[:-1]))
+            previous = buffer
+        self._last_input = previous
+        self._u0_row = np.ascontiguousarray(np.append(weights[-1][0], biases[-1][0]))
+
+    def network_u0(self, x: np.ndarray) -> float:
+        """The network's u(k) for raw features ``x`` (no safety layer)."""
+        if x is not self._x:
+            self._x[:] = x
+        for w, src, dst in self._hidden:
+            np.dot(w, src, out=dst)
+            np.tanh(dst, out=dst)
+        return float(np.dot(self._u0_row, self._last_input))
+
+    def network_output(self, x: np.ndarray) -> np.ndarray:
+        """The whole sequence u(k) .. u(k+N-1) for raw features (rows), no safety layer."""
+        return self.network.forward(x)
+
+    # -- safety layer ----------------------------------------------------------------------------
+
+    def _build_battery_model(self) -> None:
+        model = self.vehicle.control_model
+        self._model = model
+        self._b = tuple(float(c) for c in model.battery_power_coefficients)
+        self._p_max = float(model.power_limit_w)
+        self._soc_lower = float(model.soc_lower)
+        self._soc_upper = float(model.soc_upper)
+        # largest one-step SOC change within the power limit; away from the bounds by more than
+        # this, only the power limit can bind
+        soc = np.linspace(self._soc_lower, self._soc_upper, _SOC_GRID_POINTS)
+        change = max(
+            float(np.max(np.abs(model.soc_next(soc, np.full_like(soc, p)) - soc)))
+            for p in (self._p_max, -self._p_max)
+        )
+        step = _SOC_STEP_SAFETY * change
+        self._soc_safe_lo = self._soc_lower + step
+        self._soc_safe_hi = self._soc_upper - step
+
+    def _battery_violation(self, u: float, soc: float, td: float, wm: float) -> int:
+        """+1: discharges too hard (raise u); -1: charges too hard (lower u); 0: admissible."""
+        b = self._b
+        tm = (1.0 - u) * td
+        pb = b[0] + b[1] * tm + b[2] * wm + b[3] * tm * tm + b[4] * tm * wm + b[5] * wm * wm
+        if pb > self._p_max:
+            return 1
+        if pb < -self._p_max:
+            return -1
+        if self._soc_safe_lo < soc < self._soc_safe_hi:
+            return 0
+        soc_next = self._model.soc_next(soc, pb)
+        if soc_next < self._soc_lower:
+            return 1
+        if soc_next > self._soc_upper:
+            return -1
+        return 0
+
+    def safe_split(self, u: float, obs: Observation) -> float:
+        """The admissible split nearest to ``u`` (see the module docstring, step 4)."""
+        td = obs.demand_torque_nm
+        if td <= 0.0 or not obs.moving:
+            return 1.0
+        if u != u:  # NaN: engine only
+            u = 1.0
+        u_hi = min(1.0, obs.engine_max_torque_nm / td)
+        u_lo = max(0.0, 1.0 - obs.motor_max_torque_nm / td)
+        if u_lo > u_hi:  # demand beyond both machines: engine at full load, the plant does the rest
+            u_lo = u_hi
+        u = min(max(u, u_lo), u_hi)
+        soc, wm = obs.soc, obs.motor_speed_radps
+        direction = self._battery_violation(u, soc, td, wm)
+        if direction == 0:
+            return u
+        self.projections += 1
+        bound = u_hi if direction > 0 else u_lo
+        if self._battery_violation(bound, soc, td, wm) != 0:
+            return bound  # nothing admissible: the least bad split; the plant protects itself
+        bad, good = u, bound
+        for _ in range(_BISECTION_STEPS):
+            mid = 0.5 * (bad + good)
+            if self._battery_violation(mid, soc, td, wm) == 0:
+                good = mid
+            else:
+                bad = mid
+            if abs(good - bad) < 1e-12:
+                break
+        return good
+
+    # -- policy ----------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        self.fallbacks = 0
+        self.projections = 0
+        self._fallback.reset()
+
+    def out_of_range(self, x: np.ndarray) -> bool:
+        """True if a feature lies outside the widened training ranges (or is not finite)."""
+        # a plain loop: any() over a generator costs more on the per-step path
+        for v, lo, hi in zip(x.tolist(), self._lo, self._hi, strict=True):  # noqa: SIM110
+            if not lo <= v <= hi:
+                return True
+        return False
+
+    def decide(self, obs: Observation) -> Decision:
+        if not obs.moving or obs.demand_torque_nm <= 0.0:
+            return _ENGINE_ONLY
+        x = self.features(obs, self._x)
+        if self.out_of_range(x):
+            self.fallbacks += 1
+            return Decision(self.safe_split(self._fallback.decide(obs).u, obs), fallback=True)
+        return Decision(self.safe_split(self.network_u0(x), obs))
+
+    def describe(self) -> dict[str, object]:
+        info = self.network.info
+        data = info.get("training_data", {})
+        return {
+            "name": self.name,
+            "policy_dir": str(self.policy_dir),
+            "features": list(self.network.features),
+            "horizon": self.network.horizon,
+            "hidden_layers": self.network.hidden_layers,
+            "ood_margin": self.ood_margin,
+            "training_data_hash": data.get("hash") if isinstance(data, dict) else None,
+            "out_of_range_fallbacks": self.fallbacks,
+            "safety_projections": self.projections,
+            "fallback_strategy": self._fallback.name,
+        }

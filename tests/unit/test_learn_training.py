@@ -1,0 +1,197 @@
+"""Training: the Jacobian, both optimisers, the structure search, seeds and the POLICY_DIR."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+import torch
+
+from hevmpc.errors import InputError
+from hevmpc.learn.cli import train_command
+from hevmpc.learn.config import TrainConfig, default_train_config, load_train_config
+from hevmpc.learn.dataset import Dataset, load_dataset, write_dataset
+from hevmpc.learn.network import Network
+from hevmpc.learn.synthetic import smooth_dataset
+from hevmpc.learn.train import train_policy
+from hevmpc.learn.training import Layout, forward, init_params, jacobian
+
+HORIZON = 3
+SMALL = """
+[structure]
+initial_hidden = [3, 3, 2]
+growth_step = [2, 2, 1]
+max_growth = 2
+trainings_per_structure = 2
+
+[training]
+max_epochs = 40
+
+[quick]
+max_epochs = 15
+max_growth = 1
+trainings_per_structure = 1
+max_train_samples = 200
+"""
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "ds"
+    frame, meta = smooth_dataset(9, 60, HORIZON, np.random.default_rng(7))
+    write_dataset(path, frame, meta)
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(dataset_dir) -> Dataset:
+    return load_dataset(dataset_dir)
+
+
+@pytest.fixture(scope="module")
+def small_config_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+@pytest.fixture(scope="module")
+def small(small_config_file) -> TrainConfig:
+    return load_train_config(small_config_file)
+
+
+@pytest.fixture(scope="module")
+def lm_result(dataset, small):
+    return train_policy(dataset, small)
+
+
+def test_jacobian_equals_autograd() -> None:
+    layout = Layout((4, 3, 5, 2, 3))
+    theta = init_params(layout, torch.Generator().manual_seed(0))
+    noise = torch.randn(layout.n_params, generator=torch.Generator().manual_seed(1), dtype=theta.dtype)
+    theta = theta + 0.1 * noise
+    x = torch.randn(6, 4, generator=torch.Generator().manual_seed(2), dtype=theta.dtype)
+    out, jac = jacobian(layout, theta, x)
+    expected = torch.autograd.functional.jacobian(lambda t: forward(layout, t, x).reshape(-1), theta)
+    torch.testing.assert_close(out, forward(layout, theta, x))
+    torch.testing.assert_close(jac, expected)
+
+
+def test_default_config_is_the_papers() -> None:
+    config = default_train_config()
+    assert config.structure.structures() == [(5, 5, 3), (10, 10, 6), (15, 15, 9), (20, 20, 12), (25, 25, 15)]
+    assert config.structure.trainings_per_structure == 3
+    assert config.training.max_epochs == 500
+    assert config.training.optimizer in ("lm", "adam")
+
+
+def test_config_rejects_unknown_keys_and_bad_values(tmp_path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[training]\nmax_epoch = 3\n")
+    with pytest.raises(InputError, match=r"training\.max_epoch: unknown key"):
+        load_train_config(path)
+    path.write_text("[structure]\ninitial_hidden = [5, 5]\n")
+    with pytest.raises(InputError, match="one entry per hidden layer"):
+        load_train_config(path)
+    path.write_text("[training]\noptimizer = 'sgd'\n")
+    with pytest.raises(InputError, match=r"training\.optimizer"):
+        load_train_config(path)
+    with pytest.raises(InputError, match="does not exist"):
+        load_train_config(tmp_path / "absent.toml")
+
+
+def test_lm_beats_the_mean_predictor(lm_result) -> None:
+    e = lm_result.errors
+    assert e["validation_mse"] < 0.1 * e["validation_mse_mean_predictor"]
+    assert e["test_mse"] < 0.1 * e["test_mse_mean_predictor"]
+    curve = lm_result.curves["validation"]
+    assert min(curve) < curve[0]
+
+
+def test_adam_beats_the_mean_predictor(dataset, small) -> None:
+    config = small.model_copy(
+        update={
+            "training": small.training.model_copy(update={"optimizer": "adam", "max_epochs": 30}),
+            "structure": small.structure.model_copy(update={"max_growth": 0, "trainings_per_structure": 1}),
+        }
+    )
+    e = train_policy(dataset, config).errors
+    assert e["validation_mse"] < 0.3 * e["validation_mse_mean_predictor"]
+
+
+def test_structure_search_visits_the_documented_structures(lm_result, small) -> None:
+    search = lm_result.structure_search
+    assert [s["hidden_layers"] for s in search] == [[3, 3, 2], [5, 5, 3], [7, 7, 4]]
+    assert all(len(s["trainings"]) == 2 for s in search)
+    best = min(search, key=lambda s: s["best_validation_mse"])
+    assert lm_result.network.hidden_layers == best["hidden_layers"]
+    for s in search:
+        assert s["best_validation_mse"] == min(t["validation_mse"] for t in s["trainings"])
+
+
+def test_same_seed_same_network_other_seed_other(dataset, small) -> None:
+    quick = small.quick_variant()
+    a = train_policy(dataset, quick).network
+    b = train_policy(dataset, quick).network
+    c = train_policy(dataset, quick.with_seed(5)).network
+    for wa, wb in zip(a.weights, b.weights, strict=True):
+        np.testing.assert_array_equal(wa, wb)
+    assert not np.array_equal(a.weights[0], c.weights[0])
+
+
+def _train(data, out, config, force=False) -> None:
+    train_command(data=data, out=out, config=config, quick=True, seed=3, force=force, quiet=True)
+
+
+def test_train_command_writes_the_policy_folder(dataset_dir, small_config_file, tmp_path) -> None:
+    out = tmp_path / "policy"
+    _train(dataset_dir, out, small_config_file)
+    assert {p.name for p in out.iterdir()} == {
+        "policy.json",
+        "weights.npz",
+        "error_histogram.png",
+        "learning_curves.png",
+        "structure_search.png",
+    }
+    meta = json.loads((out / "policy.json").read_text())
+    dataset_meta = json.loads((dataset_dir / "dataset.json").read_text())
+    assert meta["features"] == dataset_meta["features"]
+    assert meta["horizon"] == HORIZON
+    assert meta["outputs"] == ["u_0", "u_1", "u_2"]
+    assert meta["training_data"]["hash"] == dataset_meta["hash"]
+    assert meta["hyperparameters"]["training"]["seed"] == 3
+    assert meta["hyperparameters"]["training"]["max_epochs"] == 15  # --quick
+    assert {"validation_mse", "test_mse", "train_mse"} <= set(meta["errors"])
+    assert len(meta["structure_search"]) == 2
+    # input_ranges are the training rows' [min, max]
+    ds = load_dataset(dataset_dir)
+    train_rows = np.isin(ds.drive_id, meta["training_data"]["drives"]["train"])
+    ranges = np.asarray(meta["input_ranges"])
+    assert ranges.shape == (len(ds.features), 2)
+    assert np.all(ranges[:, 0] >= ds.inputs[train_rows].min(axis=0) - 1e-12)
+    assert np.all(ranges[:, 1] <= ds.inputs[train_rows].max(axis=0) + 1e-12)
+    net = Network.load(out)
+    assert net.features == ds.features
+    # an existing output folder is refused, then replaced whole with --force
+    with pytest.raises(InputError, match="exists"):
+        _train(dataset_dir, out, small_config_file)
+    (out / "stale.txt").write_text("old")
+    _train(dataset_dir, out, small_config_file, force=True)
+    assert not (out / "stale.txt").exists()
+
+
+def test_train_command_bad_inputs_write_nothing(tmp_path, small_config_file) -> None:
+    out = tmp_path / "policy"
+    with pytest.raises(InputError, match="does not exist"):
+        _train(tmp_path / "nope", out, None)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_shipped_toml_documents_every_key() -> None:
+    from importlib import resources
+
+    data = tomllib.loads(resources.files("hevmpc.learn").joinpath("default_train.toml").read_text())
+    TrainConfig.model_validate(data)
