@@ -85,9 +85,9 @@ def stage_key(stage: Stage, config: StudyConfig, upstream: dict[str, str]) -> st
 
 def prepare_run_dir(out: Path) -> None:
     """A run folder is reused (its stages are keyed); any other existing folder is refused."""
-    if out.exists() and not (out / RUN_MARKER).exists():
-        if not out.is_dir() or any(out.iterdir()):
-            raise InputError(f"{out}: exists and is not a hevmpc run folder (choose another --out)")
+    foreign = out.exists() and not (out / RUN_MARKER).exists()
+    if foreign and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"{out}: exists and is not a hevmpc run folder (choose another --out)")
     (out / "stages").mkdir(parents=True, exist_ok=True)
     (out / RUN_MARKER).write_text(json.dumps({"hevmpc": __version__}) + "\n")
 

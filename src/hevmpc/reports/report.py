@@ -34,6 +34,10 @@ PAPER = {
 }
 
 
+def _gap_pct(run: dict[str, Any], reference: dict[str, Any]) -> float:
+    return 100.0 * (run["fuel_kg_soc_corrected"] / reference["fuel_kg_soc_corrected"] - 1.0)
+
+
 def _order(strategy: str) -> int:
     return STRATEGY_ORDER.index(strategy) if strategy in STRATEGY_ORDER else len(STRATEGY_ORDER)
 
@@ -102,7 +106,7 @@ def results_table(results: list[dict[str, Any]]) -> Table:
 
 def headline_table(results: list[dict[str, Any]]) -> Table:
     """Mean SOC-corrected fuel per drive set and strategy, and gaps to DP and NMPC."""
-    by = defaultdict(dict)
+    by: defaultdict[tuple[str, str], dict[str, Any]] = defaultdict(dict)
     for r in results:
         by[(r["set"], r["cycle"])][r["strategy"]] = r
     rows = []
@@ -117,11 +121,7 @@ def headline_table(results: list[dict[str, Any]]) -> Table:
             gaps = {}
             for ref in ("dp", "nmpc", "rule"):
                 pairs = [(run[st], run[ref]) for run in runs if ref in run]
-                gaps[ref] = (
-                    f"{np.mean([100 * (a['fuel_kg_soc_corrected'] / b['fuel_kg_soc_corrected'] - 1) for a, b in pairs]):+.2f}"
-                    if pairs
-                    else "-"
-                )
+                gaps[ref] = f"{np.mean([_gap_pct(a, b) for a, b in pairs]):+.2f}" if pairs else "-"
             rows.append(
                 [
                     drive_set,
@@ -196,14 +196,14 @@ def hyperparameter_table(policy: dict[str, Any] | None) -> Table | None:
 
 def paper_comparison(results: list[dict[str, Any]]) -> Table:
     def mean_gap(drive_set: str | None, a: str, b: str) -> str:
-        by = defaultdict(dict)
+        by: defaultdict[str, dict[str, float]] = defaultdict(dict)
         for r in results:
             if drive_set is None or r["set"] == drive_set:
                 by[r["cycle"]][r["strategy"]] = r["fuel_kg_soc_corrected"]
         gaps = [100 * (v[a] / v[b] - 1) for v in by.values() if a in v and b in v]
         return f"{np.mean(gaps):+.2f}" if gaps else "-"
 
-    rows = [
+    rows: list[list[Any]] = [
         ["NMPC fuel vs rule, %", f"-{PAPER['nmpc_vs_rule_fuel_saving_pct']}", mean_gap(None, "nmpc", "rule")],
         [
             "DNN-MPC fuel vs NMPC, trained, %",
@@ -220,14 +220,15 @@ def paper_comparison(results: list[dict[str, Any]]) -> Table:
         "Beside the paper (a different vehicle and route: shapes, not values)",
         ["figure", "paper", "this run"],
         rows,
-        "Paper: its own Hyundai P2 hybrid on a 9.6 km Daegu route; ours: the public stand-in vehicle and route. "
-        "Our gaps use SOC-corrected fuel; the paper compares raw fuel at near-equal final SOC.",
+        "Paper: its own Hyundai P2 hybrid on a 9.6 km Daegu route; ours: the public stand-in vehicle "
+        "and route. Our gaps use SOC-corrected fuel; the paper compares raw fuel at near-equal final SOC.",
     )
 
 
 def _embed(path: Path) -> str:
     data = base64.b64encode(path.read_bytes()).decode()
-    return f"<figure><img src='data:image/png;base64,{data}'/><figcaption>{html.escape(path.stem)}</figcaption></figure>"
+    caption = html.escape(path.stem)
+    return f"<figure><img src='data:image/png;base64,{data}'/><figcaption>{caption}</figcaption></figure>"
 
 
 def build_report(
