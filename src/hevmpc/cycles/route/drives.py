@@ -324,11 +324,16 @@ def _progress_bar(total: int, enabled: bool) -> Iterator[Callable[[], None]]:
         yield lambda: bar.advance(task)
 
 
+def _csv_digits(x: np.ndarray) -> np.ndarray:
+    return np.array([float(f"{v:.10g}") for v in x])
+
+
 def _to_cycle(route: Route, seed: int, d: _Done) -> tuple[Cycle, dict]:
     name = f"drive_{d.index:03d}"
-    v = d.run.speed_mps
+    # to the CSV's 10 digits, so that the drives in memory equal those read back from the files
+    v = _csv_digits(d.run.speed_mps)
     t = np.arange(len(v)) * STEP_LENGTH_S
-    grade = route.grade_at(d.run.distance_m)
+    grade = _csv_digits(route.grade_at(d.run.distance_m))
     cycle = Cycle.from_arrays(name, t, v, grade, sample_time_s=STEP_LENGTH_S, source=_source(route, seed))
     at_red = [
         s for s in d.run.stops if s.get("signal") and str(s.get("signal_state", "")).lower() in ("r", "y")

@@ -31,6 +31,8 @@ CONNECT_TIMEOUT_S = 60.0
 """SUMO loads the network before it listens; a 50 km route loads in well under a second."""
 CALL_TIMEOUT_S = 30.0
 """One TraCI call (one simulation step at most) taking longer than this means SUMO hangs."""
+SUMO_EXIT_TIMEOUT_S = 5.0
+"""After TraCI's close SUMO writes its outputs and quits; it is killed if it has not by then."""
 DRIVE_WALL_TIMEOUT_S = 300.0
 """Wall-clock limit of one drive; a 9.6 km drive takes about a second."""
 EGO_STUCK_S = 300.0
@@ -43,6 +45,8 @@ STANDSTILL_MPS = 0.1
 """Below this the vehicle stands (as in ``Cycle.stops``)."""
 STOP_AT_SIGNAL_M = 200.0
 """A standstill within this distance before a signal counts as a stop at that signal (a queue)."""
+END_ZONE_M = 20.0
+"""Standstills this close to the end are the arrival, not stops on the way."""
 MIN_LENGTH_FRACTION = 0.98
 """A drive shorter than this fraction of the route did not reach its end."""
 SUMO_OPTIONS = (
@@ -69,7 +73,8 @@ class DriveRun:
     depart_s: float = 0.0
     """Simulated time of the ego's departure (later than planned if the first edge was full)."""
     stops: list[dict[str, object]] = field(default_factory=list)
-    """Each standstill after moving: time and position in the drive, and the signal ahead."""
+    """Each standstill on the way (the arrival excluded): time and position in the drive, and
+    the signal ahead if it is within ``STOP_AT_SIGNAL_M`` (its id, distance and colour)."""
     background_teleports: int = 0
     failure: str | None = None
 
@@ -160,16 +165,18 @@ def run_drive(
                 f"{exc}; SUMO log: {_tail(log)}"
             ) from None
         finally:
+            closed = False
             if conn is not None:
-                # already failing or closed if this raises; the kill below ends SUMO in any case
+                # if this raises, SUMO is already gone or failing; the kill below ends it anyway
                 with contextlib.suppress(Exception):
                     conn.close(wait=False)
+                    closed = True
+            if closed:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=SUMO_EXIT_TIMEOUT_S)
             if proc.poll() is None:
-                try:
-                    proc.wait(timeout=2.0)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+                proc.kill()
+            proc.wait()
 
 
 def _drive_loop(
@@ -242,6 +249,7 @@ def _drive_loop(
                 f"the ego vehicle did not finish within {end_s - depart_s:.0f} s "
                 f"(mean speed below {MIN_MEAN_SPEED_KPH:g} km/h)"
             )
+    stops = [s for s in stops if float(s["position_m"]) < odometer[-1] - END_ZONE_M]
     run = DriveRun(np.array(speeds), np.array(odometer), depart_s, stops, background_teleports)
     run.failure = _check_trace(route, run)
     return run
