@@ -1,0 +1,113 @@
+"""One DP study of a cycle: the optimum, its replay through the simulator, lambda and the files.
+
+``run_dp`` is what ``hevmpc dp`` and the pipeline call; ``DpRun.save`` writes the folder
+(SPEC ``hevmpc dp``): ``summary.json`` (the simulate keys for the replay, strategy ``dp``, plus
+``dp_*`` keys), ``trace.csv``, ``lambda.json`` (the default form, ``EquivalenceFactor``),
+``lambda_fits.json`` (both forms with residuals, and the averaged profile), ``costtogo.npz`` and
+the figures ``costtogo.png`` and ``lambda.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hevmpc import __version__
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.dp.equivalence import EquivalenceFactor
+from hevmpc.dp.lambda_fit import LambdaFit, LambdaProfile, fit_all, lambda_profile, write_fits_json
+from hevmpc.dp.policy import DpPolicy
+from hevmpc.dp.settings import DpSettings, default_dp_settings
+from hevmpc.dp.solver import DpProblem, DpResult
+from hevmpc.sim.simulator import simulate
+from hevmpc.sim.trajectory import Trajectory
+from hevmpc.vehicle.vehicle import Vehicle
+
+G_PER_KG = 1000.0
+
+
+@dataclass(frozen=True)
+class DpRun:
+    result: DpResult
+    trajectory: Trajectory
+    """The DP policy replayed through the simulator on the plant."""
+    profile: LambdaProfile
+    fits: dict[str, LambdaFit]
+    default_form: str
+
+    @property
+    def equivalence_factor(self) -> EquivalenceFactor:
+        """The fit in the default form (``lambda_form``), as written to ``lambda.json``."""
+        return self.fits[self.default_form].factor
+
+    def summary(self) -> dict[str, Any]:
+        s = self.trajectory.summary()
+        s.update(self.result.summary())
+        s["dp_replay_fuel_difference_kg"] = s["fuel_kg"] - self.result.fuel_kg
+        f = self.equivalence_factor
+        s["lambda"] = {
+            "form": f.form,
+            "lambda0": f.lambda0,
+            "kb": f.kb,
+            "ka": f.ka,
+            "soc_ref": f.soc_ref,
+            "residual_rms": f.residual_rms,
+        }
+        return s
+
+    def save(self, out_dir: str | Path, *, figures: bool = True) -> None:
+        out = Path(out_dir)
+        self.trajectory.save(out)
+        (out / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
+        self.equivalence_factor.to_json(out / "lambda.json")
+        write_fits_json(out / "lambda_fits.json", self.fits, self.profile, self.default_form)
+        self.result.save_npz(out / "costtogo.npz")
+        if figures:
+            from hevmpc.dp.figures import plot_cost_to_go, plot_lambda
+
+            plot_cost_to_go(self.result, out / "costtogo.png")
+            plot_lambda(self.profile, self.fits, self.default_form, out / "lambda.png")
+
+
+def lambda_source(result: DpResult, cycle: Cycle) -> dict[str, Any]:
+    """Where a fit comes from: cycle, model, grid, final condition, code version."""
+    s = result.settings
+    return {
+        "cycle": cycle.name,
+        "cycle_source": cycle.source,
+        "duration_s": cycle.duration_s,
+        "distance_km": round(cycle.distance_km, 4),
+        "model": s.model,
+        "soc_points": s.soc_points,
+        "split_points": s.split_points,
+        "final_soc_method": s.final_soc_method,
+        "penalty_factor": s.penalty_factor,
+        "soc0": result.soc0,
+        "dp_fuel_kg": result.fuel_kg,
+        "hevmpc_version": __version__,
+    }
+
+
+def equivalence_from_result(
+    result: DpResult, cycle: Cycle, settings: DpSettings | None = None
+) -> tuple[LambdaProfile, dict[str, LambdaFit]]:
+    """Eq. 6 profile of a DP result and both fits (SOC_ref = the DP's initial SOC, as the paper)."""
+    s = settings or result.settings
+    profile = lambda_profile(result, s.lambda_min_valid_fraction)
+    fits = fit_all(profile, result.soc_target, s.lambda_fit_soc_range, lambda_source(result, cycle))
+    return profile, fits
+
+
+def run_dp(
+    vehicle: Vehicle, cycle: Cycle, *, soc0: float | None = None, settings: DpSettings | None = None
+) -> DpRun:
+    """Solve the DP of ``cycle``, replay it through the simulator and fit lambda."""
+    settings = settings or default_dp_settings()
+    problem = DpProblem(vehicle, cycle, settings)
+    result = problem.solve(soc0)
+    policy = DpPolicy(vehicle, problem=problem, result=result)
+    trajectory = simulate(cycle, policy, soc0=result.soc0, vehicle=vehicle)
+    profile, fits = equivalence_from_result(result, cycle, settings)
+    return DpRun(result, trajectory, profile, fits, settings.lambda_form)
