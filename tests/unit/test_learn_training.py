@@ -195,3 +195,35 @@ def test_shipped_toml_documents_every_key() -> None:
 
     data = tomllib.loads(resources.files("hevmpc.learn").joinpath("default_train.toml").read_text())
     TrainConfig.model_validate(data)
+
+
+def test_commands_register_with_typer(dataset_dir, small_config_file, tmp_path) -> None:
+    import typer
+    from typer.testing import CliRunner
+
+    from hevmpc.export.cli import export_command
+
+    app = typer.Typer()
+    app.command("train")(train_command)
+    app.command("export")(export_command)
+    runner = CliRunner()
+    assert "--data" in runner.invoke(app, ["train", "--help"]).output
+    assert "--format" in runner.invoke(app, ["export", "--help"]).output
+    out = tmp_path / "p"
+    args = [
+        "train",
+        "--data",
+        str(dataset_dir),
+        "--config",
+        str(small_config_file),
+        "--quick",
+        "--out",
+        str(out),
+    ]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "trained" in result.output and (out / "policy.json").is_file()
+    result = runner.invoke(
+        app, ["export", "--policy", str(out), "--format", "onnx", "--out", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 0, result.output
