@@ -252,14 +252,15 @@ def demand_xml(route: Route, network: Network, settings: DriveSettings, end_s: f
     """
     traffic = route.traffic
     root = ET.Element("routes")
-    ET.SubElement(
-        root,
-        "vType",
-        id="background",
-        vClass="passenger",
-        **{k: str(v) for k, v in BACKGROUND_DRIVER.items()},
-    )
-    ego_driver = {
+    background = {"id": "background", "vClass": "passenger"} | {
+        k: str(v) for k, v in BACKGROUND_DRIVER.items()
+    }
+    ET.SubElement(root, "vType", attrib=background)
+    ego_type = {
+        "id": "ego",
+        "vClass": "passenger",
+        "speedDev": "0",
+        "color": "1,0,0",
         "accel": f"{settings.accel_mps2:g}",
         "decel": f"{settings.decel_mps2:g}",
         "emergencyDecel": f"{EGO_EMERGENCY_DECEL_MPS2:g}",
@@ -267,7 +268,7 @@ def demand_xml(route: Route, network: Network, settings: DriveSettings, end_s: f
         "tau": f"{settings.tau_s:g}",
         "speedFactor": f"{settings.speed_factor:g}",
     }
-    ET.SubElement(root, "vType", id="ego", vClass="passenger", speedDev="0", color="1,0,0", **ego_driver)
+    ET.SubElement(root, "vType", attrib=ego_type)
     n_seg = len(route.segments)
     demand = settings.arterial_veh_per_h_per_lane
     lanes = [s.lanes for s in route.segments]

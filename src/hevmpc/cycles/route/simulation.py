@@ -16,6 +16,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,7 @@ class DriveRun:
     """Odometer at each sample."""
     depart_s: float = 0.0
     """Simulated time of the ego's departure (later than planned if the first edge was full)."""
-    stops: list[dict[str, object]] = field(default_factory=list)
+    stops: list[dict[str, Any]] = field(default_factory=list)
     """Each standstill on the way (the arrival excluded): time and position in the drive, and
     the signal ahead if it is within ``STOP_AT_SIGNAL_M`` (its id, distance and colour)."""
     background_teleports: int = 0
@@ -193,7 +194,7 @@ def _drive_loop(
     )
     speeds: list[float] = []
     odometer: list[float] = []
-    stops: list[dict[str, object]] = []
+    stops: list[dict[str, Any]] = []
     background_teleports = 0
     depart_s: float | None = None
     standing_s = 0.0
@@ -249,14 +250,14 @@ def _drive_loop(
                 f"the ego vehicle did not finish within {end_s - depart_s:.0f} s "
                 f"(mean speed below {MIN_MEAN_SPEED_KPH:g} km/h)"
             )
-    stops = [s for s in stops if float(s["position_m"]) < odometer[-1] - END_ZONE_M]
+    stops = [s for s in stops if s["position_m"] < odometer[-1] - END_ZONE_M]
     run = DriveRun(np.array(speeds), np.array(odometer), depart_s, stops, background_teleports)
     run.failure = _check_trace(route, run)
     return run
 
 
-def _stop_record(conn, t_s: float, position_m: float) -> dict[str, object]:
-    record: dict[str, object] = {"t_s": round(t_s, 1), "position_m": round(position_m, 1), "signal": None}
+def _stop_record(conn, t_s: float, position_m: float) -> dict[str, Any]:
+    record: dict[str, Any] = {"t_s": round(t_s, 1), "position_m": round(position_m, 1), "signal": None}
     for tls_id, _link, distance, state in conn.vehicle.getNextTLS(EGO_ID):
         if distance <= STOP_AT_SIGNAL_M:
             record.update(signal=tls_id, signal_distance_m=round(float(distance), 1), signal_state=state)

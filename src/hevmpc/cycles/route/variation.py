@@ -185,7 +185,7 @@ class DriveSettings:
 
     def driver(self) -> dict[str, float]:
         keys = ("speed_factor", "accel_mps2", "decel_mps2", "sigma", "tau_s")
-        return {k: _rounded(getattr(self, k)) for k in keys}
+        return {k: round(float(getattr(self, k)), 4) for k in keys}
 
 
 def _rounded(x: object) -> object:
