@@ -107,11 +107,11 @@ class _Interpolant:
         p = np.clip(pos, 0.0, top)
         i = np.minimum(p.astype(np.intp), top - 1)
         out = self.padded[i] + (p - i) * self.slopes[i]
-        if self.boundary_pos < self.first_pos:
-            near = p < self.first_pos
+        if self.boundary_pos <= self.first_pos:  # also when equal: rounding just below b
+            near = pos < self.first_pos
             if near.any():
-                near &= p >= self.boundary_pos - SOC_BOUND_TOLERANCE * self.inv_step
-                out[near] = self.boundary_cost + (p[near] - self.boundary_pos) * self.near_slope
+                near &= pos >= self.boundary_pos - SOC_BOUND_TOLERANCE * self.inv_step
+                out[near] = self.boundary_cost + (pos[near] - self.boundary_pos) * self.near_slope
         return out
 
     def __call__(self, soc: FloatArray) -> FloatArray:

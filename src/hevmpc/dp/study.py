@@ -111,3 +111,26 @@ def run_dp(
     trajectory = simulate(cycle, policy, soc0=result.soc0, vehicle=vehicle)
     profile, fits = equivalence_from_result(result, cycle, settings)
     return DpRun(result, trajectory, profile, fits, settings.lambda_form)
+
+
+def dp_study(
+    cycle: Cycle,
+    out_dir: str | Path,
+    *,
+    vehicle: Vehicle | None = None,
+    soc0: float | None = None,
+    soc_points: int | None = None,
+    split_points: int | None = None,
+    form: str | None = None,
+    settings: DpSettings | None = None,
+) -> dict[str, Any]:
+    """``run_dp`` and ``DpRun.save`` into ``out_dir`` (the pipeline's DP stage); returns the summary.
+    Grid sizes and the lambda form override ``settings`` (default: ``default_dp.toml``)."""
+    from hevmpc.dp.settings import with_overrides
+
+    s = with_overrides(
+        settings or default_dp_settings(), soc_points=soc_points, split_points=split_points, lambda_form=form
+    )
+    run = run_dp(vehicle or Vehicle.default(), cycle, soc0=soc0, settings=s)
+    run.save(out_dir)
+    return run.summary()
