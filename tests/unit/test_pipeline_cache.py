@@ -1,0 +1,77 @@
+"""Stages cached by content: a change recomputes that stage and those after it, and no other."""
+
+import json
+
+import pytest
+
+from hevmpc.errors import InputError
+from hevmpc.experiments.config import load_study
+from hevmpc.experiments.pipeline import Stage, run_stages
+
+
+def make_stages(calls):
+    def runner(name):
+        def run(ctx):
+            calls.append(name)
+            for dep, folder in ctx.inputs.items():
+                assert (folder / "out.txt").exists(), dep
+            (ctx.out_dir / "out.txt").write_text(name)
+            return {"name": name}
+
+        return run
+
+    return [
+        Stage("drives", (), lambda c: c.drives.model_dump(), runner("drives")),
+        Stage("dp", ("drives",), lambda c: c.dp.model_dump(), runner("dp")),
+        Stage("evaluate", ("dp",), lambda c: c.evaluate.model_dump(), runner("evaluate")),
+    ]
+
+
+def test_rerun_recomputes_only_what_changed(tmp_path):
+    config = load_study()
+    calls = []
+    run_stages(make_stages(calls), config, tmp_path, quiet=True)
+    assert calls == ["drives", "dp", "evaluate"]
+    calls.clear()
+    run_stages(make_stages(calls), config, tmp_path, quiet=True)
+    assert calls == []
+    changed = config.model_copy(update={"dp": config.dp.model_copy(update={"soc_points": 201})})
+    run_stages(make_stages(calls), changed, tmp_path, quiet=True)
+    assert calls == ["dp", "evaluate"]
+    calls.clear()
+    changed2 = changed.model_copy(update={"evaluate": changed.evaluate.model_copy(update={"soc0": 0.55})})
+    run_stages(make_stages(calls), changed2, tmp_path, quiet=True)
+    assert calls == ["evaluate"]
+
+
+def test_failed_stage_leaves_earlier_results(tmp_path):
+    config = load_study()
+    calls = []
+    run_stages(make_stages(calls), config, tmp_path, quiet=True)
+    before = json.loads((tmp_path / "stages" / "dp" / "stage.json").read_text())
+
+    def boom(ctx):
+        (ctx.out_dir / "partial.txt").write_text("x")
+        raise RuntimeError("stage failed")
+
+    stages = make_stages(calls)
+    stages[1] = Stage("dp", ("drives",), lambda c: {"other": 1}, boom)
+    with pytest.raises(RuntimeError, match="stage failed"):
+        run_stages(stages, config, tmp_path, quiet=True)
+    assert json.loads((tmp_path / "stages" / "dp" / "stage.json").read_text()) == before
+    assert (tmp_path / "stages" / "drives" / "out.txt").exists()
+    leftovers = [p.name for p in (tmp_path / "stages").iterdir() if p.name.startswith(".")]
+    assert leftovers == []
+
+
+def test_foreign_folder_is_refused(tmp_path):
+    (tmp_path / "mine.txt").write_text("keep")
+    with pytest.raises(InputError, match="not a hevmpc run folder"):
+        run_stages(make_stages([]), load_study(), tmp_path, quiet=True)
+
+
+def test_study_file_rejects_unknown_keys(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("[drives]\nroute = 'default'\nn_drive = 3\n")
+    with pytest.raises(InputError, match="drives"):
+        load_study(path)
