@@ -14,7 +14,7 @@ import logging
 import os
 import tempfile
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from multiprocessing import get_all_start_methods, get_context
@@ -283,18 +283,27 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
                 out.append(_simulate(job))
                 advance()
         return out
+    # At most one drive per worker is handed out at a time, so that on Ctrl-C (which reaches
+    # the workers too and ends their SUMO runs) no queued drive starts before the pool closes.
+    results: list[_Done] = []
+    todo = list(reversed(jobs))
     with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
-        futures: list[Future[_Done]] = [pool.submit(_simulate, job) for job in jobs]
+        running: set[Future[_Done]] = {
+            pool.submit(_simulate, todo.pop()) for _ in range(min(workers, len(todo)))
+        }
         try:
             with _progress_bar(len(jobs), progress) as advance:
-                results = []
-                for fut in futures:
-                    results.append(fut.result())
-                    advance()
-                return results
+                while running:
+                    finished, running = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        results.append(fut.result())
+                        advance()
+                        if todo:
+                            running.add(pool.submit(_simulate, todo.pop()))
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
+    return results
 
 
 @contextmanager
@@ -473,8 +482,8 @@ def average_profile(drives: list[Cycle]) -> Cycle:
     t_move = np.concatenate([[0.0], np.cumsum(np.diff(grid) / np.maximum(v_mid, 1e-6))])
     standing = max(round(duration) - t_move[-1], 0.0)
     waits: dict[int, float] = {}
-    for k, (_pos, wait, _count) in zip(stop_idx, places, strict=True):
-        waits[k] = waits.get(k, 0.0) + wait
+    for k, (_pos, wait_s, _count) in zip(stop_idx, places, strict=True):
+        waits[k] = waits.get(k, 0.0) + wait_s
     total_wait = sum(waits.values())
     if total_wait <= 0:  # no common stop: the standing time is spent at the end
         waits, total_wait = {len(grid) - 1: 1.0}, 1.0
