@@ -11,6 +11,7 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.dp.policy import DpPolicy
 from hevmpc.dp.settings import default_dp_settings, with_overrides
+from hevmpc.dp.solver import solve_dp
 from hevmpc.errors import InputError
 from hevmpc.policies import make_policy
 from hevmpc.sim.simulator import simulate
@@ -80,3 +81,16 @@ def test_policy_is_bound_to_its_cycle(vehicle):
         simulate(b, policy)
     with pytest.raises(InputError, match="needs the cycle"):
         make_policy("dp", vehicle)
+
+
+@pytest.mark.parametrize("strategy", ["rule", "ecms"])
+def test_dp_at_equal_final_soc_is_a_lower_bound(vehicle, strategy):
+    """The strict form: the DP held to end at (or above) another strategy's final SOC burns no
+    more fuel. NEDC, where rule and ECMS end well above SOC_ref and the SOC correction's rate
+    exceeds what the charge is worth to the DP, so the corrected comparison alone is not enough."""
+    cycle = standard_cycle("nedc")
+    other = simulate(cycle, make_policy(strategy, vehicle)).summary()
+    hard = with_overrides(default_dp_settings(), final_soc_method="hard")
+    dp = solve_dp(vehicle, cycle, soc_target=other["soc_final"], settings=hard)
+    assert dp.soc_final >= other["soc_final"] - 1e-9
+    assert dp.fuel_kg <= other["fuel_kg"]

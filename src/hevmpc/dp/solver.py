@@ -444,23 +444,28 @@ class DpProblem:
             boundary_cost[k] = float(np.min(edge_cost))
         return cost_to_go, boundary, boundary_cost, policy
 
-    def solve(self, soc0: float | None = None) -> DpResult:
+    def solve(self, soc0: float | None = None, *, soc_target: float | None = None) -> DpResult:
+        """The optimum from ``soc0`` (default SOC_ref) with the final condition on ``soc_target``
+        (default ``soc0``: charge-sustaining; another target compares the DP with a strategy
+        that ends elsewhere at equal final SOC)."""
         b = self.battery
         soc0 = self.vehicle.params.battery.soc_reference if soc0 is None else float(soc0)
-        if not b.soc_lower <= soc0 <= b.soc_upper:
-            raise InputError(f"--soc0 {soc0}: outside the SOC bounds [{b.soc_lower}, {b.soc_upper}]")
+        target = soc0 if soc_target is None else float(soc_target)
+        for label, value in (("--soc0", soc0), ("final SOC target", target)):
+            if not b.soc_lower <= value <= b.soc_upper:
+                raise InputError(f"{label} {value}: outside the SOC bounds [{b.soc_lower}, {b.soc_upper}]")
         t0 = time.perf_counter()
-        cost_to_go, boundary, boundary_cost, policy = self.backward(soc0)
+        cost_to_go, boundary, boundary_cost, policy = self.backward(target)
         start = float(self.interpolant(cost_to_go[0], boundary[0], boundary_cost[0])(np.array([soc0]))[0])
         if not np.isfinite(start) or soc0 < boundary[0] - SOC_BOUND_TOLERANCE:
             raise DpInfeasibleError(
                 f"cycle {self.cycle.name!r}: no admissible split sequence from SOC {soc0} meets the SOC "
-                f"bounds and the final condition ({self.settings.final_soc_method}, target {soc0}); "
+                f"bounds and the final condition ({self.settings.final_soc_method}, target {target}); "
                 f"the lowest feasible initial SOC is {boundary[0]:.4f}"
             )
         soc, u, fuel, power, infeasible = self.forward(soc0, cost_to_go, boundary, boundary_cost)
         solve_time = time.perf_counter() - t0
-        terminal = float(self.terminal_cost_g(np.array([soc[-1]]), soc0)[0])
+        terminal = float(self.terminal_cost_g(np.array([soc[-1]]), target)[0])
         return DpResult(
             cycle_name=self.cycle.name,
             settings=self.settings,
@@ -472,7 +477,7 @@ class DpProblem:
             boundary_cost_g=np.where(np.isnan(boundary_cost), np.inf, boundary_cost),
             policy_index=policy,
             soc0=soc0,
-            soc_target=soc0,
+            soc_target=target,
             soc=soc,
             u=u,
             fuel_g=fuel,
@@ -510,7 +515,13 @@ class DpProblem:
 
 
 def solve_dp(
-    vehicle: Vehicle, cycle: Cycle, *, soc0: float | None = None, settings: DpSettings | None = None
+    vehicle: Vehicle,
+    cycle: Cycle,
+    *,
+    soc0: float | None = None,
+    soc_target: float | None = None,
+    settings: DpSettings | None = None,
 ) -> DpResult:
-    """The DP optimum of ``cycle`` from ``soc0`` (default SOC_ref), ending charge-sustaining."""
-    return DpProblem(vehicle, cycle, settings).solve(soc0)
+    """The DP optimum of ``cycle`` from ``soc0`` (default SOC_ref), ending charge-sustaining
+    (or at ``soc_target``)."""
+    return DpProblem(vehicle, cycle, settings).solve(soc0, soc_target=soc_target)
