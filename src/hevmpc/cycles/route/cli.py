@@ -37,10 +37,12 @@ def drives_command(
 ) -> None:
     """Simulate K drives of a route through background traffic and write them as cycle CSVs.
 
-    Writes drive_000.csv ... (time_s, speed_mps, grade_pct at 1 Hz), drives.json (route, seed, each
-    drive's traffic and driver settings, trained or untrained set, length, duration, stops) and
-    drives.png (speed against distance: trained mean +-1.5 sigma, untrained drives over it).
+    Writes drive_000.csv ... (1 Hz cycle files), drives.json (route, seed, each drive's traffic
+    and driver settings, trained or untrained set, length, duration, stops) and drives.png
+    (speed against distance: the trained mean +-1.5 sigma and the untrained drives). See
+    docs/route.md.
     """
+
     the_route = load_route(route)
     check_output_dir(out, force=force)
     show_progress = not quiet and sys.stdout.isatty()
