@@ -186,13 +186,16 @@ def format_summary(s: dict) -> str:
 
 def _register_optional_commands() -> None:
     """Commands that live beside the code they drive."""
+    from hevmpc.cycles.route import route_app
+    from hevmpc.data.cli import collect_command
     from hevmpc.dp.cli import dp_command
+    from hevmpc.export.cli import export_command
+    from hevmpc.learn.cli import train_command
 
     app.command("dp")(dp_command)
-    try:
-        from hevmpc.cycles.route import route_app
-    except ImportError:  # pragma: no cover - the route module ships with the package
-        return
+    app.command("collect")(collect_command)
+    app.command("train")(train_command)
+    app.command("export")(export_command)
     app.add_typer(route_app, name="route", help="Repeated-route drives with the SUMO traffic simulator.")
 
 

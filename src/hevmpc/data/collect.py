@@ -1,0 +1,282 @@
+"""NMPC-labelled datasets: closed-loop NMPC over drives from several initial SOCs.
+
+An *episode* is one drive simulated from one initial SOC with the NMPC in the loop, through the
+one simulator. At every step with positive demand (where the split matters and the network will
+be asked) it records the features of the observation, the NMPC's optimal sequence u*(k..k+N-1),
+the solve's status and time. Failed solves are kept with their status and are never trained on.
+
+Resumable: episodes are written one Parquet part each, atomically, into ``DATASET_DIR.partial``
+beside the output; a rerun after any interruption (even ``kill -9``) skips the parts that exist
+and ends with the same dataset as an uninterrupted run. Only when all parts exist is the dataset
+assembled (``samples.parquet`` + ``dataset.json``) and moved into place.
+
+Parallel: local worker processes, or a Dask distributed cluster (``scheduler`` address). Episodes
+are deterministic (the NMPC has no randomness); the seed's ``SeedSequence`` only draws the extra
+initial SOCs needed to reach ``min_samples``, so either backend gives the same samples.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.errors import InputError
+from hevmpc.policies.base import Decision, Observation, Policy
+
+PARTIAL_SUFFIX = ".partial"
+CONFIG_FILE = "collection.json"
+PART_PREFIX = "episode-"
+
+
+class CollectionConfig(BaseModel):
+    """What to collect (the dataset's identity: a change gives another dataset)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    soc0: list[float] = Field(min_length=1)
+    """Initial SOCs; every drive is run from each."""
+    min_samples: int = Field(ge=1)
+    """At least this many samples: episodes from extra initial SOCs are added until reached."""
+    horizon: int = Field(ge=1)
+    seed: int
+    """Draws the extra initial SOCs (uniform over the range of ``soc0``)."""
+    lambda_file: str | None = None
+    """lambda.json for the NMPC; the package default when absent."""
+    features: list[str] | None = None
+    """Feature names (hevmpc.learn.features); default: the paper's plus the richer set."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    index: int
+    drive: Cycle
+    soc0: float
+
+
+def default_features(horizon: int) -> list[str]:
+    """The paper's inputs (SOC, previewed accelerations) plus what richer sets need."""
+    from hevmpc.learn.features import paper_features
+
+    extra = [
+        "speed_mps",
+        *(f"demand_torque_{i}" for i in range(horizon)),
+        *(f"speed_{i}" for i in range(horizon)),
+    ]
+    return [*paper_features(horizon), *extra]
+
+
+class _Recorder(Policy):
+    """Wraps the NMPC: decides as it does and records each solve's sample."""
+
+    name = "nmpc"
+
+    def __init__(self, nmpc: Any, features: Sequence[str]) -> None:
+        super().__init__(nmpc.vehicle)
+        from hevmpc.learn.features import FeatureExtractor
+
+        self.nmpc = nmpc
+        self.extract = FeatureExtractor(features)
+        self.n_features = len(features)
+        self.rows: list[tuple[int, np.ndarray, np.ndarray, str, float]] = []
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+        self.rows = []
+
+    def decide(self, obs: Observation) -> Decision:
+        step = self.nmpc.step(obs)
+        if obs.moving and obs.demand_torque_nm > 0:
+            solution = step.solution
+            horizon = self.nmpc.horizon
+            if solution is None:
+                u = np.full(horizon, np.nan)
+                status, solve_us = step.reason, 0.0
+            else:
+                u = np.asarray(solution.u, dtype=float)
+                status, solve_us = solution.status, solution.solve_time_s * 1e6
+            x = self.extract(obs, np.empty(self.n_features))
+            self.rows.append((obs.step, x, u, status, solve_us))
+        return Decision(step.u, step.fallback)
+
+
+def run_episode(episode: Episode, config: CollectionConfig) -> pd.DataFrame:
+    """One drive from one initial SOC with the NMPC in the loop; its samples as a frame."""
+    from hevmpc.learn.dataset import samples_frame
+    from hevmpc.policies.nmpc import NmpcPolicy
+    from hevmpc.sim.simulator import simulate
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    features = config.features or default_features(config.horizon)
+    nmpc = NmpcPolicy(Vehicle.default(), horizon=config.horizon, lambda_file=config.lambda_file)
+    recorder = _Recorder(nmpc, features)
+    simulate(episode.drive, recorder, soc0=episode.soc0, horizon=config.horizon)
+    rows = recorder.rows
+    n = len(rows)
+    frame = samples_frame(
+        features,
+        [episode.drive.name] * n,
+        [r[0] for r in rows],
+        np.array([r[1] for r in rows]).reshape(n, len(features)),
+        np.array([r[2] for r in rows]).reshape(n, config.horizon),
+        status=[r[3] for r in rows],
+        solve_us=[r[4] for r in rows],
+    )
+    frame.insert(2, "episode", episode.index)
+    frame.insert(3, "soc0", episode.soc0)
+    return frame
+
+
+def plan_episodes(drives: Sequence[Cycle], config: CollectionConfig) -> list[Episode]:
+    """Every drive from every ``soc0``, then from extra drawn SOCs until ``min_samples`` is
+    reached (counting the steps with positive demand, the ones that become samples)."""
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    if not drives:
+        raise InputError("collect: no drives to collect on")
+    vehicle = Vehicle.default()
+    per_drive = [int(np.sum(vehicle.demand(d).demand_torque_nm > 0)) for d in drives]
+    if sum(per_drive) == 0:
+        raise InputError("collect: the drives never demand positive torque")
+    episodes = [Episode(0, d, s) for s in config.soc0 for d in drives]
+    total = len(config.soc0) * sum(per_drive)
+    rng = np.random.default_rng(np.random.SeedSequence(config.seed))
+    lo, hi = min(config.soc0), max(config.soc0)
+    while total < config.min_samples:
+        soc = float(rng.uniform(lo, hi)) if hi > lo else lo
+        for d, count in zip(drives, per_drive, strict=True):
+            episodes.append(Episode(0, d, soc))
+            total += count
+    return [Episode(i, e.drive, e.soc0) for i, e in enumerate(episodes)]
+
+
+def _part_name(index: int) -> str:
+    return f"{PART_PREFIX}{index:05d}.parquet"
+
+
+def _write_part(folder: Path, index: int, frame: pd.DataFrame) -> None:
+    target = folder / _part_name(index)
+    tmp = folder / f".{target.name}.tmp-{os.getpid()}"
+    frame.to_parquet(tmp, index=False)
+    os.replace(tmp, target)
+
+
+def _open_partial(partial: Path, identity: dict[str, Any]) -> None:
+    partial.mkdir(parents=True, exist_ok=True)
+    marker = partial / CONFIG_FILE
+    if marker.exists():
+        if json.loads(marker.read_text()) != identity:
+            raise InputError(
+                f"{partial}: an interrupted collection with another configuration is there; "
+                "remove it or collect into another folder"
+            )
+    else:
+        tmp = partial / f".{CONFIG_FILE}.tmp"
+        tmp.write_text(json.dumps(identity, indent=2) + "\n")
+        os.replace(tmp, marker)
+    for stale in partial.glob(".*.tmp-*"):
+        stale.unlink()
+
+
+def _local_results(
+    todo: list[Episode], config: CollectionConfig, workers: int
+) -> Iterable[tuple[int, pd.DataFrame]]:
+    if workers <= 1:
+        for e in todo:
+            yield e.index, run_episode(e, config)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(run_episode, e, config): e.index for e in todo}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+
+
+def _dask_results(
+    todo: list[Episode], config: CollectionConfig, address: str
+) -> Iterable[tuple[int, pd.DataFrame]]:
+    from distributed import Client
+    from distributed import as_completed as dask_completed
+
+    try:
+        client = Client(address, timeout="20s")
+    except OSError as exc:
+        raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
+    try:
+        futures = [
+            client.submit(run_episode, e, config, key=f"hevmpc-episode-{e.index}", pure=False) for e in todo
+        ]
+        index_of = {f.key: e.index for f, e in zip(futures, todo, strict=True)}
+        for future in dask_completed(futures):
+            yield index_of[future.key], future.result()
+    finally:
+        client.close()
+
+
+def collect(
+    drives: Sequence[Cycle],
+    config: CollectionConfig,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: bool = False,
+    on_part: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Collect into ``out`` (which must not exist); returns the dataset's ``dataset.json``."""
+    from hevmpc import __version__
+    from hevmpc.learn.dataset import write_dataset
+    from hevmpc.progress import progress_iter
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    out = Path(out)
+    if out.exists():
+        raise InputError(f"{out}: output folder exists (use --force to replace it)")
+    episodes = plan_episodes(drives, config)
+    identity = {
+        "config": config.model_dump(),
+        "drives": [d.name for d in drives],
+        "drive_hash": [hashlib.sha256(np.asarray(d.speed_mps).tobytes()).hexdigest()[:16] for d in drives],
+        "episodes": len(episodes),
+    }
+    partial = out.with_name(out.name + PARTIAL_SUFFIX)
+    _open_partial(partial, identity)
+    todo = [e for e in episodes if not (partial / _part_name(e.index)).exists()]
+    results = _dask_results(todo, config, scheduler) if scheduler else _local_results(todo, config, workers)
+    for index, frame in progress_iter(results, total=len(todo), label="collect", enabled=progress):
+        _write_part(partial, index, frame)
+        if on_part is not None:
+            on_part(index)
+
+    frames = [pd.read_parquet(partial / _part_name(e.index)) for e in episodes]
+    samples = pd.concat(frames, ignore_index=True)
+    features = config.features or default_features(config.horizon)
+    vehicle = Vehicle.default()
+    meta = {
+        "features": features,
+        "horizon": config.horizon,
+        "config": identity,
+        "vehicle": vehicle.params.model_dump(include={"name", "description", "sample_time_s"}),
+        "code_version": __version__,
+        "samples": len(samples),
+        "trainable": int((samples["status"] == "ok").sum()),
+        "status_counts": samples["status"].value_counts().to_dict(),
+        "episodes": [{"index": e.index, "drive": e.drive.name, "soc0": e.soc0} for e in episodes],
+    }
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    write_dataset(tmp, samples, meta)
+    os.replace(tmp, out)
+    shutil.rmtree(partial, ignore_errors=True)
+    return json.loads((out / "dataset.json").read_text())
