@@ -1,0 +1,220 @@
+"""Nonlinear MPC of the torque split (``--strategy nmpc``): the paper's Eq. 4 with CasADi.
+
+Each step the policy solves, over the next N previewed steps,
+
+    min  sum_k  fuel_g(u(k)) + lambda(SOC(k)) (SOC(k+1) - SOC(k))
+    s.t. SOC(k+1) = f(SOC(k), u(k)) (Eq. 3 on the polynomials of Eq. 2),
+         soc_lower <= SOC(k+1) <= soc_upper, 0 <= u(k) <= 1, torque and power limits,
+
+applies u(0) and keeps the plan: shifted by one step, it is the next solve's warm start and the
+fallback if that solve fails. The problem is plain data (``NmpcProblem``); the solver is built
+from it once (``NmpcSolver``). Formulation, defaults and measurements: docs/nmpc.md.
+
+lambda(SOC): by default the equivalence factor of the default study, ``hevmpc/dp/
+default_lambda.json`` (DP on the default route's average trained drive); until that file exists,
+a constant lambda derived from the ECMS factor, lambda = -s0 C Vc(SOC_ref) / LHV, marked as such
+in ``describe()``. ``lambda_file`` takes another lambda.json. The NMPC never fits lambda on the
+cycle it drives.
+
+Faults never stop the loop: a solve counts only if the solver reports success and the answer is
+finite, within bounds and in time. Otherwise the step falls back (``Decision.fallback``) to the
+shifted previous plan if it is still feasible, else to the rule-based split.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from hevmpc.dp.equivalence import EquivalenceFactor
+from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.nmpc_problem import FloatArray, NmpcProblem, StageData
+from hevmpc.policies.nmpc_settings import NmpcSettings, SolverName, default_nmpc_settings
+from hevmpc.policies.nmpc_solver import Guess, NmpcSolution, NmpcSolver
+from hevmpc.policies.rule import RulePolicy
+from hevmpc.policies.settings import default_settings
+from hevmpc.vehicle.vehicle import Vehicle
+
+DEFAULT_LAMBDA_PACKAGE = "hevmpc.dp"
+DEFAULT_LAMBDA_FILE = "default_lambda.json"
+G_PER_KG = 1000.0
+ENGINE_ONLY = 1.0
+"""Last-resort split when even the rule gives no finite answer (non-finite observation)."""
+
+
+def ecms_equivalence_factor(vehicle: Vehicle) -> EquivalenceFactor:
+    """Constant lambda = -s0 C Vc(SOC_ref) / LHV from the ECMS factor s0 (the stand-in until the
+    default study's DP lambda exists)."""
+    s0 = default_settings().ecms.equivalence_factor
+    battery = vehicle.params.battery
+    soc_ref = battery.soc_reference
+    voc = float(vehicle.control_model.voc_v(soc_ref))
+    lhv_jpg = vehicle.params.engine.lower_heating_value_jpkg / G_PER_KG
+    return EquivalenceFactor(
+        form="quadratic",
+        lambda0=-s0 * battery.capacity_as * voc / lhv_jpg,
+        ka=0.0,
+        soc_ref=soc_ref,
+        source={
+            "derived_from": "ecms.equivalence_factor",
+            "equivalence_factor": s0,
+            "formula": "lambda0 = -s0 * C * Vc(SOC_ref) / LHV_g",
+            "note": f"stand-in until {DEFAULT_LAMBDA_PACKAGE}/{DEFAULT_LAMBDA_FILE} exists",
+        },
+    )
+
+
+def load_equivalence_factor(
+    vehicle: Vehicle, lambda_file: str | Path | None = None
+) -> tuple[EquivalenceFactor, str]:
+    """lambda(SOC) and where it came from: ``lambda_file``, else the packaged default study's
+    ``default_lambda.json``, else the ECMS-derived stand-in."""
+    if lambda_file is not None:
+        return EquivalenceFactor.from_json(lambda_file), f"file:{lambda_file}"
+    packaged = resources.files(DEFAULT_LAMBDA_PACKAGE).joinpath(DEFAULT_LAMBDA_FILE)
+    if packaged.is_file():
+        with resources.as_file(packaged) as path:
+            return EquivalenceFactor.from_json(path), DEFAULT_LAMBDA_FILE
+    return ecms_equivalence_factor(vehicle), "ecms-derived"
+
+
+@dataclass(frozen=True)
+class NmpcStep:
+    """What the policy did at one step: the applied split, and the plan behind it."""
+
+    u: float
+    fallback: bool
+    reason: str
+    """``ok``, or why the solve was not used (solver status, ``non-finite-input``, ...)."""
+    source: str
+    """``nmpc``, ``shifted-plan`` or ``rule``."""
+    solution: NmpcSolution | None
+    """The solve's answer (None when the input was not finite and no solve was made)."""
+
+
+class NmpcPolicy(Policy):
+    name = "nmpc"
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        horizon: int | None = None,
+        lambda_file: str | Path | None = None,
+        *,
+        settings: NmpcSettings | None = None,
+        solver: SolverName | None = None,
+        equivalence_factor: EquivalenceFactor | None = None,
+    ) -> None:
+        super().__init__(vehicle)
+        self.settings = settings or default_nmpc_settings()
+        n = self.settings.horizon if horizon is None else int(horizon)
+        if equivalence_factor is not None:
+            lam, self.lambda_origin = equivalence_factor, "given"
+        else:
+            lam, self.lambda_origin = load_equivalence_factor(vehicle, lambda_file)
+        self.problem = NmpcProblem.for_vehicle(
+            vehicle,
+            horizon=n,
+            equivalence_factor=lam,
+            soc_bounds=self.settings.soc_bounds,
+            idle_split_weight_g=self.settings.idle_split_weight_g,
+        )
+        self.solver = NmpcSolver(self.problem, self.settings, solver)
+        self._rule = RulePolicy(vehicle)
+        self._tol = self.settings.acceptance_tolerance
+        self.reset()
+
+    @property
+    def horizon(self) -> int:
+        return self.problem.horizon
+
+    def reset(self) -> None:
+        self._plan: NmpcSolution | None = None
+        self._plan_age = 0
+        self._guess: Guess | None = None
+        self.fallback_reasons: Counter[str] = Counter()
+        """Fallback steps of the current drive, by reason."""
+        self.last_step: NmpcStep | None = None
+
+    def decide(self, obs: Observation) -> Decision:
+        step = self.step(obs)
+        return Decision(step.u, step.fallback)
+
+    def step(self, obs: Observation) -> NmpcStep:
+        """Solve at ``obs``, apply u(0) or fall back; keep the plan."""
+        stage = StageData.from_preview(obs.preview, self.problem.horizon, self.settings.min_split_interval)
+        soc = obs.soc
+        if not (math.isfinite(soc) and stage.finite):
+            result = self._fall_back(obs, stage, "non-finite-input", None)
+        else:
+            solution = self.solver.solve(soc, stage, self._guess)
+            if solution.accepted:
+                self._plan, self._plan_age = solution, 0
+                self._guess = self.solver.warm_start(solution)
+                result = NmpcStep(float(solution.u[0]), False, "ok", "nmpc", solution)
+            else:
+                result = self._fall_back(obs, stage, solution.status, solution)
+        self.last_step = result
+        return result
+
+    def _fall_back(
+        self, obs: Observation, stage: StageData, reason: str, solution: NmpcSolution | None
+    ) -> NmpcStep:
+        self.fallback_reasons[reason] += 1
+        plan_u = self._shifted_plan(obs.soc, stage)
+        if plan_u is not None:
+            self._plan_age += 1
+            if self._guess is not None:
+                self._guess = self.solver.shift(*self._guess)
+            return NmpcStep(float(plan_u[0]), True, reason, "shifted-plan", solution)
+        self._plan, self._guess = None, None
+        u = self._rule.decide(obs).u
+        if not math.isfinite(u):
+            u = ENGINE_ONLY
+        return NmpcStep(min(max(u, 0.0), 1.0), True, reason, "rule", solution)
+
+    def _shifted_plan(self, soc: float, stage: StageData) -> FloatArray | None:
+        """The rest of the kept plan from this step on, if it is still feasible from ``soc``:
+        within this step's u bounds and, by the model, within the SOC and power bounds."""
+        if self._plan is None:
+            return None
+        start = self._plan_age + 1
+        n = self.problem.horizon
+        remaining = n - start
+        if remaining <= 0 or not math.isfinite(soc):
+            return None
+        u = self._plan.u[start:]
+        if not np.isfinite(stage.parameters[:, :remaining]).all():
+            return None
+        tol = self._tol
+        if (u < stage.u_lower[:remaining] - tol).any() or (u > stage.u_upper[:remaining] + tol).any():
+            return None
+        # the model over the planned steps (the rollout spans the horizon: pad with u = 0)
+        u_full = np.concatenate([u, np.zeros(start)])
+        soc_path, _, power = self.solver.rollout(soc, u_full[None, :], stage.parameters)
+        soc_path = soc_path.full().ravel()[:remaining]
+        power = power.full().ravel()[:remaining]
+        pr = self.problem
+        if (
+            not np.isfinite(soc_path).all()
+            or (soc_path < pr.soc_lower - tol).any()
+            or (soc_path > pr.soc_upper + tol).any()
+            or (power > pr.power_limit_w * (1 + tol)).any()
+        ):
+            return None
+        return np.clip(u, stage.u_lower[:remaining], stage.u_upper[:remaining])
+
+    def describe(self) -> dict[str, object]:
+        return {
+            "name": self.name,
+            "solver": self.solver.solver_name,
+            "lambda_origin": self.lambda_origin,
+            **self.problem.describe(),
+            "settings": self.settings.model_dump(),
+            "fallback_reasons": dict(self.fallback_reasons),
+        }

@@ -1,0 +1,181 @@
+"""The NMPC problem of the paper's Eq. 4, described as plain data.
+
+``NmpcProblem`` holds everything that defines the optimal control problem: horizon, sample time,
+the control-oriented model (its coefficients), the equivalence factor lambda(SOC), the SOC and
+battery power bounds and the SOC-bound penalty. ``nmpc_solver.NmpcSolver`` builds a solver from
+it once; per step only the parameters change: the initial SOC and, for each step of the horizon,
+the previewed demand (``StageData``).
+
+Per step k of the horizon, with the preview's demand Td, shaft speeds we, wm and flags:
+
+- driving (moving, Td > 0): Te = u Td, Tm = (1 - u) Td (Eq. 1), fuel = mdot_f(Te, we) (Eq. 2);
+  the torque limits become bounds on u: 1 - Tm_max / Td <= u <= Te_max / Td;
+- braking (moving, Td <= 0): fuel cut, the motor regenerates Tm = max(Td, -Tgen) as the plant
+  does, its battery power no lower than -P_max, and the SOC no higher than soc_upper (the plant
+  hands the rest to the friction brakes); u has no effect and is pinned to 0;
+- standstill: no fuel, no battery power, u pinned to 0.
+
+Battery power Pb = Pb(Tm, wm) (Eq. 2) <= P_max, SOC(k+1) = f(SOC(k), Pb) (Eq. 3), and the stage
+cost is fuel [g] + lambda(SOC(k)) (SOC(k+1) - SOC(k)) (Eq. 4 with Eq. 7's lambda). The model
+functions come from ``vehicle.control_model``; nothing here re-types an equation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from hevmpc.dp.equivalence import EquivalenceFactor
+from hevmpc.policies.base import Preview
+from hevmpc.policies.nmpc_settings import SocBoundSettings
+from hevmpc.vehicle.control_model import ControlModel
+from hevmpc.vehicle.vehicle import Vehicle
+
+FloatArray = NDArray[np.float64]
+
+STAGE_PARAMETERS: tuple[str, ...] = (
+    "drive_torque_nm",
+    "engine_speed_radps",
+    "motor_speed_radps",
+    "regen_torque_nm",
+    "driving",
+    "moving",
+    "braking",
+)
+"""Rows of ``StageData.parameters``, one column per step of the horizon."""
+
+
+@dataclass(frozen=True)
+class NmpcProblem:
+    """The optimal control problem of Eq. 4 as plain data; ``NmpcSolver`` builds from it."""
+
+    horizon: int
+    """N: steps of the prediction (and of the preview it needs)."""
+    sample_time_s: float
+    model: ControlModel
+    """The control-oriented polynomials (Eqs. 2-3)."""
+    equivalence_factor: EquivalenceFactor
+    """lambda(SOC), g per unit SOC (negative)."""
+    soc_lower: float
+    soc_upper: float
+    power_limit_w: float
+    """Battery power limit, both directions."""
+    soc_bounds: SocBoundSettings
+    """Soft or hard SOC bounds, and the penalty of the soft ones."""
+    idle_split_weight_g: float
+    """g per unit u^2 where u has no effect (braking, standstill): pins the plan's u to 0."""
+
+    @classmethod
+    def for_vehicle(
+        cls,
+        vehicle: Vehicle,
+        *,
+        horizon: int,
+        equivalence_factor: EquivalenceFactor,
+        soc_bounds: SocBoundSettings,
+        idle_split_weight_g: float,
+    ) -> NmpcProblem:
+        if horizon < 1:
+            raise ValueError(f"NMPC horizon must be at least 1, got {horizon}")
+        battery = vehicle.params.battery
+        return cls(
+            horizon=horizon,
+            sample_time_s=vehicle.sample_time_s,
+            model=vehicle.control_model,
+            equivalence_factor=equivalence_factor,
+            soc_lower=battery.soc_lower,
+            soc_upper=battery.soc_upper,
+            power_limit_w=battery.power_limit_w,
+            soc_bounds=soc_bounds,
+            idle_split_weight_g=idle_split_weight_g,
+        )
+
+    @property
+    def soft(self) -> bool:
+        return self.soc_bounds.mode == "soft"
+
+    def stage_function(self) -> ca.Function:
+        """One step of the horizon on CasADi symbols:
+        (SOC, u, parameters) -> (SOC next, fuel g, battery power W)."""
+        m = self.model
+        soc = ca.SX.sym("soc")
+        u = ca.SX.sym("u")
+        p = ca.SX.sym("p", len(STAGE_PARAMETERS))
+        td, we, wm, t_regen, driving, moving, braking = (p[i] for i in range(len(STAGE_PARAMETERS)))
+        engine_torque = u * td
+        motor_torque = (1 - u) * td + t_regen
+        fuel_g = driving * m.fuel_rate_gps(engine_torque, we) * self.sample_time_s
+        power = ca.fmax(moving * m.battery_power_w(motor_torque, wm), -self.power_limit_w)
+        soc_next = m.soc_next(soc, power)
+        # the plant caps regeneration at the SOC upper bound (friction brakes take the rest)
+        soc_next = ca.if_else(braking > 0, ca.fmin(soc_next, self.soc_upper), soc_next)
+        return ca.Function(
+            "nmpc_stage",
+            [soc, u, p],
+            [soc_next, fuel_g, power],
+            ["soc", "u", "p"],
+            ["soc_next", "fuel_g", "pb_w"],
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "horizon": self.horizon,
+            "sample_time_s": self.sample_time_s,
+            "soc_lower": self.soc_lower,
+            "soc_upper": self.soc_upper,
+            "power_limit_w": self.power_limit_w,
+            "soc_bounds": self.soc_bounds.model_dump(),
+            "idle_split_weight_g": self.idle_split_weight_g,
+            "lambda": asdict(self.equivalence_factor),
+        }
+
+
+@dataclass(frozen=True)
+class StageData:
+    """The per-step parameters of one solve, from the preview."""
+
+    parameters: FloatArray
+    """(len(STAGE_PARAMETERS), N), rows as ``STAGE_PARAMETERS``."""
+    u_lower: FloatArray
+    u_upper: FloatArray
+    driving: NDArray[np.bool_]
+    """Steps where u matters (moving, positive demand)."""
+    finite: bool
+    """Every parameter and bound is a finite number (else no solve is attempted)."""
+
+    @classmethod
+    def from_preview(cls, preview: Preview, horizon: int, min_interval: float) -> StageData:
+        """Parameters and u bounds of the next ``horizon`` steps; u's interval is never narrower
+        than ``min_interval``. A preview of another length than the horizon is an error: the
+        simulator must be run with the policy's horizon."""
+        td = preview.demand_torque_nm
+        if td.shape[0] != horizon:
+            raise ValueError(
+                f"the preview has {td.shape[0]} steps, the NMPC's horizon is {horizon}: "
+                "simulate with the same horizon"
+            )
+        moving = preview.moving
+        driving = moving & (td > 0)
+        braking = moving ^ driving
+        p = np.empty((len(STAGE_PARAMETERS), horizon))
+        p[0] = td * driving  # a NaN demand stays NaN (NaN * 0)
+        p[1] = preview.engine_speed_radps
+        p[2] = preview.motor_speed_radps
+        p[3] = np.maximum(td, -preview.motor_max_generator_torque_nm) * braking
+        p[4] = driving
+        p[5] = moving
+        p[6] = braking
+        inverse_td = 1.0 / np.where(driving, td, 1.0)
+        # off the drive steps u has no effect: free on [0, 1], pinned to 0 by a tiny cost (equal
+        # bounds would change fatrop's structure from step to step)
+        u_upper = np.where(driving, np.minimum(1.0, preview.engine_max_torque_nm * inverse_td), 1.0)
+        u_lower = np.where(driving, np.maximum(0.0, 1.0 - preview.motor_max_torque_nm * inverse_td), 0.0)
+        # demand beyond engine plus motor: both at their maximum, as the plant does (a sliver of
+        # an interval rather than equal bounds, for the same reason)
+        u_lower = np.minimum(u_lower, np.maximum(u_upper - min_interval, 0.0))
+        finite = bool(np.isfinite(p.sum() + u_lower.sum() + u_upper.sum()))
+        return cls(p, u_lower, u_upper, driving, finite)

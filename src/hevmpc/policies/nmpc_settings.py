@@ -1,0 +1,126 @@
+"""Typed, validated NMPC settings read from ``default_nmpc.toml``.
+
+Every number the NMPC uses that is not the vehicle's or the equivalence factor's lives in that
+file: the default horizon and solver, the SOC-bound penalty, the wall-time cap, and each
+solver's tolerances and iteration limits. A wrong or unknown key is an error naming it.
+"""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hevmpc.errors import InputError
+
+SolverName = Literal["ipopt", "fatrop", "sqp"]
+SOLVER_NAMES: tuple[str, ...] = ("ipopt", "fatrop", "sqp")
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SocBoundSettings(_Frozen):
+    mode: Literal["soft", "hard"]
+    """How the predicted SOC is kept above soc_lower + ``lower_backoff``: ``soft``, by a
+    quadratic penalty below it (and a hard floor ``max_violation`` further down); ``hard``, as a
+    bound on every predicted SOC (infeasible when no split can keep it, and the step falls back)."""
+    penalty_g: float = Field(gt=0)
+    """Soft mode: grams of fuel per unit SOC squared below the floor. With |lambda| ~ 300 g, a
+    weight of 1e7 lets the plan dip 1.5e-5 below the floor at most when it can avoid it."""
+    max_violation: float = Field(ge=0)
+    """Soft mode: how far below the floor the plan may go at all; both modes: margin of the
+    states' upper box above soc_upper (the model caps SOC there, the margin keeps a capped state
+    off its bound)."""
+    lower_backoff: float = Field(ge=0)
+    """The NMPC keeps its predicted SOC this far above soc_lower: the polynomial model's
+    battery power differs from the plant's maps, and the plant's bound must not be met."""
+
+
+class IpoptSettings(_Frozen):
+    tolerance: float = Field(gt=0)
+    """IPOPT ``tol``: convergence tolerance on the scaled NLP error."""
+    max_iterations: int = Field(ge=1)
+    mu_init: float = Field(gt=0)
+    """Initial barrier parameter: small, since the warm start is already close."""
+    warm_start_multipliers: bool
+    """Warm-start the bound and constraint multipliers too (``warm_start_init_point``)."""
+    linear_solver: str
+    """IPOPT's sparse linear solver (``mumps`` ships with CasADi)."""
+
+
+class FatropSettings(_Frozen):
+    tolerance: float = Field(gt=0)
+    """fatrop ``tolerance``: convergence tolerance on the scaled NLP error."""
+    max_iterations: int = Field(ge=1)
+    mu_init: float = Field(gt=0)
+    """Initial barrier parameter."""
+    bound_push: float = Field(gt=0)
+    """How far the initial point is pushed inside its bounds (IPOPT's ``bound_push``)."""
+
+
+class SqpSettings(_Frozen):
+    qpsol: Literal["qrqp", "hpipm", "qpoases", "osqp"]
+    """QP solver of each SQP iteration: ``qrqp`` (CasADi's sparse active set), ``hpipm``
+    (interior point on the stage structure), ``qpoases`` (dense active set) or ``osqp``."""
+    max_iterations: int = Field(ge=1)
+    tol_pr: float = Field(gt=0)
+    """Primal infeasibility tolerance."""
+    tol_du: float = Field(gt=0)
+    """Dual infeasibility tolerance."""
+    warm_start_multipliers: bool
+    """Start from the shifted previous multipliers too (the QP's active set)."""
+
+
+class NmpcSettings(_Frozen):
+    horizon: int = Field(ge=1)
+    """Default prediction horizon N (steps); the preview must be as long."""
+    solver: SolverName
+    """Default solver: ``ipopt`` (the reference), ``fatrop`` or ``sqp``."""
+    max_solve_time_s: float = Field(gt=0)
+    """Wall-time cap per solve. IPOPT stops itself there; a solve of any solver that takes
+    longer counts as failed (its answer would come too late) and the step falls back."""
+    acceptance_tolerance: float = Field(ge=0)
+    """Slack on u and SOC bounds when checking a solver's answer (the solvers' own tolerance)."""
+    idle_split_weight_g: float = Field(gt=0)
+    """g per unit u^2 on the steps where u has no effect (braking, standstill): pins u to 0 there
+    without equal bounds, which would change fatrop's problem structure from step to step."""
+    min_split_interval: float = Field(gt=0)
+    """Narrowest interval of u (where the demand exceeds engine plus motor, the limits meet)."""
+    jit: bool
+    """Compile the NLP's functions to C at build time (needs a C compiler; slower build)."""
+    soc_bounds: SocBoundSettings
+    ipopt: IpoptSettings
+    fatrop: FatropSettings
+    sqp: SqpSettings
+
+
+def _load(text: str, source: str) -> NmpcSettings:
+    try:
+        return NmpcSettings.model_validate(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(f"{source}: {where}: {msg}") from None
+
+
+@functools.cache
+def default_nmpc_settings() -> NmpcSettings:
+    text = resources.files("hevmpc.policies").joinpath("default_nmpc.toml").read_text()
+    return _load(text, "default_nmpc.toml")
+
+
+def load_nmpc_settings(path: str | Path) -> NmpcSettings:
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read NMPC settings ({exc.strerror})") from None
+    return _load(text, str(path))
