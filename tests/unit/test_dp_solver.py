@@ -37,12 +37,11 @@ def test_default_settings_load_and_reject_unknown_keys(tmp_path):
         settings(soc_points=1)
 
 
-@pytest.mark.parametrize("model", ["plant"])
-def test_dp_step_is_the_plant_step(vehicle, model):
+def test_dp_step_is_the_plant_step(vehicle):
     """For random (step, SOC, split) the DP's transition and fuel equal Plant.step, and the
     splits the DP admits are exactly those the plant applies without override or violation."""
     cycle = urban_cycle(150, 16.0, "steps")
-    problem = DpProblem(vehicle, cycle, settings(model=model, split_points=21))
+    problem = DpProblem(vehicle, cycle, settings(split_points=21))
     plant = Plant(vehicle)
     drive = plant.prepare(vehicle.demand(cycle))
     rng = np.random.default_rng(7)
