@@ -190,7 +190,10 @@ class Network:
             parse_features(meta["features"])
         except InputError as exc:
             raise InputError(f"{meta_path}: features: {exc}") from None
-        weights_path = directory / str(meta.get("weights_file", WEIGHTS_FILE))
+        weights_name = str(meta.get("weights_file", WEIGHTS_FILE))
+        if Path(weights_name).name != weights_name:
+            raise InputError(f"{meta_path}: weights_file {weights_name!r} must be a file name in the folder")
+        weights_path = directory / weights_name
         if not weights_path.is_file():
             raise InputError(f"{weights_path}: missing")
         try:

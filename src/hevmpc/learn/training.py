@@ -118,6 +118,8 @@ class TrainingRun:
     seconds: float
     curves: dict[str, list[float]] = field(default_factory=dict)
     """``train``, ``validation`` (and ``test`` if given): MSE in u units, epoch 0 = initial."""
+    elapsed_s: list[float] = field(default_factory=list)
+    """Wall-clock time from the start of the training at each point of the curves."""
 
     @property
     def validation_mse(self) -> float:
@@ -174,6 +176,8 @@ class _Monitor:
         self.best_epoch = 0
         self.best_theta: torch.Tensor | None = None
         self.fails = 0
+        self.start = time.perf_counter()
+        self.elapsed_s: list[float] = []
 
     def _mse(self, theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> float:
         residual = (forward(self.layout, theta, x) - y) * self.problem.output_scale
@@ -182,6 +186,7 @@ class _Monitor:
     def record(self, theta: torch.Tensor) -> bool:
         """Log this epoch; True when training should stop for lack of validation progress."""
         p = self.problem
+        self.elapsed_s.append(time.perf_counter() - self.start)
         with torch.no_grad():
             self.curves["train"].append(self._mse(theta, p.x_train, p.y_train))
             val = self._mse(theta, p.x_val, p.y_val)
@@ -259,6 +264,7 @@ def train_lm(
         stop,
         time.perf_counter() - start,
         monitor.curves,
+        monitor.elapsed_s,
     )
 
 
@@ -302,6 +308,7 @@ def train_adam(
         stop,
         time.perf_counter() - start,
         monitor.curves,
+        monitor.elapsed_s,
     )
 
 
