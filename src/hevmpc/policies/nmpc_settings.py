@@ -65,9 +65,10 @@ class FatropSettings(_Frozen):
 
 
 class SqpSettings(_Frozen):
-    qpsol: Literal["qrqp", "hpipm", "qpoases", "osqp"]
-    """QP solver of each SQP iteration: ``qrqp`` (CasADi's sparse active set), ``hpipm``
-    (interior point on the stage structure), ``qpoases`` (dense active set) or ``osqp``."""
+    qpsol: Literal["qrqp", "hpipm"]
+    """QP solver of each SQP iteration: ``qrqp`` (CasADi's sparse active set) or ``hpipm``
+    (interior point on the stage structure). qpOASES is left out: it prints a banner that no
+    option silences."""
     max_iterations: int = Field(ge=1)
     tol_pr: float = Field(gt=0)
     """Primal infeasibility tolerance."""
@@ -106,7 +107,9 @@ def _load(text: str, source: str) -> NmpcSettings:
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{source}: not valid TOML ({exc})") from None
     except ValidationError as exc:
-        first = exc.errors()[0]
+        # a misspelt key shows as unknown and as missing: name the unknown one
+        errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
+        first = errors[0]
         where = ".".join(str(p) for p in first["loc"])
         msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
         raise InputError(f"{source}: {where}: {msg}") from None

@@ -143,7 +143,7 @@ class NmpcSolver:
     def _options(self) -> dict[str, Any]:
         s = self.settings
         # a failed solve raises: on success the (costly) stats need not be read
-        opts: dict[str, Any] = {"print_time": False, "error_on_fail": True}
+        opts: dict[str, Any] = {"print_time": False, "error_on_fail": True, "show_eval_warnings": False}
         if s.jit:
             opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
         if self.solver_name == "ipopt":
@@ -178,9 +178,7 @@ class NmpcSolver:
         else:
             o3 = s.sqp
             qp_opts: dict[str, Any] = {"error_on_fail": False}
-            if o3.qpsol == "qpoases":
-                qp_opts |= {"printLevel": "none", "sparse": True}
-            elif o3.qpsol == "hpipm":
+            if o3.qpsol == "hpipm":
                 n = self._n
                 qp_opts |= {
                     "N": n,
@@ -189,9 +187,7 @@ class NmpcSolver:
                     "ng": [ROWS - 1] * n + [0],
                 }
                 qp_opts |= {"hpipm": {"iter_max": o3.max_iterations, "warm_start": 1}}
-            elif o3.qpsol == "osqp":
-                qp_opts |= {"osqp": {"verbose": False}}
-            elif o3.qpsol == "qrqp":
+            else:
                 qp_opts |= {"print_iter": False, "print_header": False, "print_info": False}
             opts |= {
                 "qpsol": o3.qpsol,
