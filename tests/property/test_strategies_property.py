@@ -11,7 +11,7 @@ from hevmpc.vehicle.equations import soc_next
 from hevmpc.vehicle.vehicle import Vehicle
 
 VEHICLE = Vehicle.default()
-STRATEGIES = ["rule", "ecms"]
+STRATEGIES = ["rule", "ecms", "nmpc"]
 
 
 @st.composite
