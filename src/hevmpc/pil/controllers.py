@@ -1,0 +1,106 @@
+"""The three controllers as C, each with the Python policy it must agree with.
+
+``controller(name, vehicle, policy_dir)`` gathers what a PIL run of one strategy needs: the C
+files (harness, protocol header, the strategy's port and its generated constants or code), which
+of them are the controller's own translation units, the message layout, the horizon the
+closed loop runs with, the Python reference policy and the tolerance of the comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from hevmpc.errors import InputError
+from hevmpc.pil import c_dnn, c_nmpc, c_rule
+from hevmpc.pil.c_harness import CONTROLLER_HEADER, CONTROLLER_HEADER_TEXT, MAIN_SOURCE, MAIN_TEXT
+from hevmpc.pil.protocol import Layout, header_text
+from hevmpc.policies.base import Policy
+from hevmpc.sim.simulator import DEFAULT_HORIZON
+from hevmpc.vehicle.vehicle import Vehicle
+
+STRATEGIES = ("rule", "dnn", "nmpc")
+PROTOCOL_HEADER = "pil_protocol.h"
+EXACT_TOLERANCE = 1e-9
+"""Rule and DNN-MPC: the same arithmetic on both ends (the network to a few ulp)."""
+NMPC_TOLERANCE = 1e-6
+"""NMPC: the solvers' tolerance (``tol_pr``/``tol_du``, ``acceptance_tolerance``)."""
+
+
+@dataclass(frozen=True)
+class Controller:
+    name: str
+    files: dict[str, str]
+    """File name -> C text."""
+    harness_sources: tuple[str, ...]
+    controller_sources: tuple[str, ...]
+    layout: Layout
+    python_policy: Policy
+    tolerance: float
+    describe: dict[str, object]
+
+    @property
+    def horizon(self) -> int:
+        return self.layout.horizon
+
+
+def _assemble(
+    name: str, body: dict[str, str], layout: Layout, python_policy: Policy, tolerance: float, info: dict
+) -> Controller:
+    files = {
+        PROTOCOL_HEADER: header_text(layout, name),
+        CONTROLLER_HEADER: CONTROLLER_HEADER_TEXT,
+        MAIN_SOURCE: MAIN_TEXT,
+        **body,
+    }
+    sources = tuple(sorted(f for f in body if f.endswith(".c")))
+    return Controller(name, files, (MAIN_SOURCE,), sources, layout, python_policy, tolerance, info)
+
+
+def controller(name: str, vehicle: Vehicle, policy_dir: Path | None = None) -> Controller:
+    if name == "rule":
+        layout = Layout(DEFAULT_HORIZON, 0)
+        return _assemble(
+            name,
+            c_rule.rule_controller_files(vehicle),
+            layout,
+            c_rule.python_rule(vehicle),
+            EXACT_TOLERANCE,
+            {"python_policy": "hevmpc.policies.rule.RulePolicy (default_strategies.toml)"},
+        )
+    if name == "dnn":
+        if policy_dir is None:
+            raise InputError("strategy dnn needs a trained policy folder (--policy DIR)")
+        neural = c_dnn.python_dnn(vehicle, policy_dir)
+        horizon = max(DEFAULT_HORIZON, neural.features.preview_length)
+        return _assemble(
+            name,
+            c_dnn.dnn_files(neural, horizon),
+            Layout(horizon, 0),
+            neural,
+            EXACT_TOLERANCE,
+            {
+                "python_policy": "hevmpc.policies.neural.NeuralPolicy",
+                "policy_dir": str(policy_dir),
+                "features": list(neural.network.features),
+                "hidden_layers": neural.network.hidden_layers,
+                "network": "hevmpc export --format c (hevmpc_policy.c)",
+            },
+        )
+    if name == "nmpc":
+        nmpc = c_nmpc.python_nmpc(vehicle)
+        return _assemble(
+            name,
+            c_nmpc.nmpc_files(nmpc),
+            Layout(nmpc.horizon, c_nmpc.nmpc_state_doubles(nmpc)),
+            nmpc,
+            NMPC_TOLERANCE,
+            {
+                "python_policy": "hevmpc.policies.nmpc.NmpcPolicy, solver sqp (qrqp)",
+                "solver": "CasADi sqpmethod with qrqp, C by CasADi's CodeGenerator",
+                "horizon": nmpc.horizon,
+                "lambda_origin": nmpc.lambda_origin,
+                "time_cap": "none in C (the Python policy's max_solve_time_s is not ported)",
+            },
+        )
+    raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")

@@ -1,0 +1,122 @@
+"""``PilPolicy``: a ``Policy`` whose decisions come from a controller process.
+
+In the one closed loop (``hevmpc.sim.simulate``) the plant stays in Python; each step the
+observation goes down the pipe and the target's decision comes back and drives the plant. The
+same observation is also handed to *shadows* (the host build of the same C, and the Python
+policy), whose decisions are only recorded: so the target, the host build and the Python policy
+are compared on identical inputs, step by step, without the comparison changing the run.
+
+Everything a report needs is kept per step: the packed observation, the target's reply (u,
+timing, what decided) and its state before the step (for an exact replay), and the shadows' u.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from hevmpc.pil.process import ControllerProcess, Reply
+from hevmpc.pil.protocol import FloatArray
+from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.vehicle.vehicle import Vehicle
+
+
+class Shadow(Protocol):
+    """Something that decides on the same observations without driving the plant."""
+
+    def reset(self) -> None: ...
+
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
+        """(u, elapsed_us on its machine, NaN if not measured)."""
+        ...
+
+
+class ProcessShadow:
+    """Another build of the controller (the host's), asked the same observation."""
+
+    def __init__(self, process: ControllerProcess) -> None:
+        self.process = process
+
+    def reset(self) -> None:
+        self.process.reset()
+
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
+        reply = self.process.step(packed)
+        return reply.u, reply.elapsed_us
+
+
+class PolicyShadow:
+    """A Python policy, asked the same observation."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy = policy
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
+        return self.policy.decide(obs).u, float("nan")
+
+
+@dataclass
+class StepRecord:
+    observation: FloatArray
+    state_before: FloatArray
+    reply: Reply
+    shadows: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+class PilPolicy(Policy):
+    """Forwards ``decide`` to a controller process; records every step."""
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        process: ControllerProcess,
+        name: str,
+        shadows: Mapping[str, Shadow] | None = None,
+        describe: dict[str, object] | None = None,
+    ) -> None:
+        super().__init__(vehicle)
+        self.process = process
+        self.name = name
+        self.shadows = dict(shadows or {})
+        self._describe = dict(describe or {})
+        self.records: list[StepRecord] = []
+        self._state = np.zeros(process.layout.state_doubles)
+
+    def reset(self) -> None:
+        self.records = []
+        self._state = self.process.reset().state
+        for shadow in self.shadows.values():
+            shadow.reset()
+
+    def decide(self, obs: Observation) -> Decision:
+        packed = self.process.layout.pack_observation(obs)
+        reply = self.process.step(packed)
+        record = StepRecord(packed, self._state, reply)
+        self.records.append(record)
+        self._state = reply.state
+        for name, shadow in self.shadows.items():
+            record.shadows[name] = shadow.decide(obs, packed)
+        return Decision(reply.u, reply.fallback)
+
+    def describe(self) -> dict[str, object]:
+        return {"name": self.name, "pil": True, **self._describe}
+
+    # -- per-step arrays -------------------------------------------------------------------------
+
+    def u(self) -> FloatArray:
+        return np.array([r.reply.u for r in self.records])
+
+    def elapsed_us(self) -> FloatArray:
+        return np.array([r.reply.elapsed_us for r in self.records])
+
+    def shadow_u(self, name: str) -> FloatArray:
+        return np.array([r.shadows[name][0] for r in self.records if name in r.shadows])
+
+    def shadow_us(self, name: str) -> FloatArray:
+        return np.array([r.shadows[name][1] for r in self.records if name in r.shadows])
