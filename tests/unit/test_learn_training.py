@@ -27,6 +27,7 @@ max_growth = 2
 trainings_per_structure = 2
 
 [training]
+optimizer = "lm"
 max_epochs = 40
 
 [quick]
