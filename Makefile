@@ -19,7 +19,17 @@ lint: setup
 	$(VENV)/bin/ruff format --check src tests benchmarks tools
 	$(VENV)/bin/mypy
 
-test: lint
+# PIL toolchain (Debian): the ARM cross compiler and QEMU user mode, installed only if absent
+.PHONY: pil-deps
+PIL_SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+pil-deps:
+	@if command -v arm-linux-gnueabihf-gcc >/dev/null 2>&1 && command -v qemu-arm >/dev/null 2>&1; then \
+		echo "pil-deps: arm-linux-gnueabihf-gcc and qemu-arm found"; \
+	else \
+		$(PIL_SUDO) apt-get update && $(PIL_SUDO) apt-get install -y gcc-arm-linux-gnueabihf qemu-user; \
+	fi
+
+test: lint pil-deps
 	$(PY) -m pytest -q
 
 demo: setup
