@@ -15,7 +15,7 @@ from hevmpc.learn.config import TrainConfig, default_train_config, load_train_co
 from hevmpc.learn.dataset import Dataset, load_dataset, write_dataset
 from hevmpc.learn.network import Network
 from hevmpc.learn.synthetic import smooth_dataset
-from hevmpc.learn.train import train_policy
+from hevmpc.learn.train import train_network, train_policy
 from hevmpc.learn.training import Layout, forward, init_params, jacobian
 
 HORIZON = 3
@@ -65,7 +65,7 @@ def small(small_config_file) -> TrainConfig:
 
 @pytest.fixture(scope="module")
 def lm_result(dataset, small):
-    return train_policy(dataset, small)
+    return train_network(dataset, small)
 
 
 def test_jacobian_equals_autograd() -> None:
@@ -118,7 +118,7 @@ def test_adam_beats_the_mean_predictor(dataset, small) -> None:
             "structure": small.structure.model_copy(update={"max_growth": 0, "trainings_per_structure": 1}),
         }
     )
-    e = train_policy(dataset, config).errors
+    e = train_network(dataset, config).errors
     assert e["validation_mse"] < 0.3 * e["validation_mse_mean_predictor"]
 
 
@@ -134,9 +134,9 @@ def test_structure_search_visits_the_documented_structures(lm_result, small) -> 
 
 def test_same_seed_same_network_other_seed_other(dataset, small) -> None:
     quick = small.quick_variant()
-    a = train_policy(dataset, quick).network
-    b = train_policy(dataset, quick).network
-    c = train_policy(dataset, quick.with_seed(5)).network
+    a = train_network(dataset, quick).network
+    b = train_network(dataset, quick).network
+    c = train_network(dataset, quick.with_seed(5)).network
     for wa, wb in zip(a.weights, b.weights, strict=True):
         np.testing.assert_array_equal(wa, wb)
     assert not np.array_equal(a.weights[0], c.weights[0])
@@ -162,8 +162,15 @@ def test_train_command_writes_the_policy_folder(dataset_dir, small_config_file, 
     assert meta["horizon"] == HORIZON
     assert meta["outputs"] == ["u_0", "u_1", "u_2"]
     assert meta["training_data"]["hash"] == dataset_meta["hash"]
-    assert meta["hyperparameters"]["training"]["seed"] == 3
-    assert meta["hyperparameters"]["training"]["max_epochs"] == 15  # --quick
+    assert meta["training_config"]["training"]["seed"] == 3
+    assert meta["training_config"]["training"]["max_epochs"] == 15  # --quick
+    table = meta["hyperparameters"]  # the paper's Table I
+    assert table["initial_neurons"] == [3, 3, 2] and table["maximum_structure_change"] == 1
+    assert (
+        table["training_times_for_one_nn"] == 1 and table["epochs"] == 15 and table["number_of_layers"] == 3
+    )
+    assert meta["validation_error"] == meta["errors"]["validation_mse"]
+    assert meta["test_error"] == meta["errors"]["test_mse"]
     assert {"validation_mse", "test_mse", "train_mse"} <= set(meta["errors"])
     assert len(meta["structure_search"]) == 2
     # input_ranges are the training rows' [min, max]
@@ -228,3 +235,25 @@ def test_commands_register_with_typer(dataset_dir, small_config_file, tmp_path) 
         app, ["export", "--policy", str(out), "--format", "onnx", "--out", str(tmp_path / "o")]
     )
     assert result.exit_code == 0, result.output
+
+
+def test_train_policy_selects_the_papers_inputs(tmp_path, small_config_file) -> None:
+    frame, meta = smooth_dataset(5, 40, HORIZON, np.random.default_rng(2))
+    frame["speed_mps"] = np.abs(frame["accel_0"]) * 3.0
+    meta["features"] = [*meta["features"], "speed_mps"]
+    write_dataset(tmp_path / "ds", frame, meta)
+    paper = train_policy(tmp_path / "ds", tmp_path / "paper", config=small_config_file, quick=True)
+    assert paper["features"] == ["soc", "accel_0", "accel_1", "accel_2"]
+    assert isinstance(paper["validation_error"], float) and isinstance(paper["test_error"], float)
+    everything = load_train_config(small_config_file)
+    everything = everything.model_copy(
+        update={"inputs": everything.inputs.model_copy(update={"features": "all"})}
+    )
+    full = train_policy(tmp_path / "ds", tmp_path / "all", config=everything, quick=True)
+    assert full["features"] == meta["features"]
+    named = everything.model_copy(
+        update={"inputs": everything.inputs.model_copy(update={"features": ["warp"]})}
+    )
+    with pytest.raises(InputError, match="unknown feature 'warp'"):
+        train_policy(tmp_path / "ds", tmp_path / "bad", config=named, quick=True)
+    assert not (tmp_path / "bad").exists()

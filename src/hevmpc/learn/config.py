@@ -17,6 +17,12 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class InputSettings(_Frozen):
+    features: Literal["paper", "all"] | list[str]
+    """Which of the dataset's features the network reads: "paper" (SOC and the previewed
+    accelerations, Eq. 9a), "all" (every feature in dataset.json) or a list of names."""
+
+
 class SplitSettings(_Frozen):
     validation_fraction: float = Field(gt=0.0, lt=1.0)
     """Share of the drives held out for early stopping and the choice of structure."""
@@ -104,6 +110,7 @@ class QuickSettings(_Frozen):
 
 
 class TrainConfig(_Frozen):
+    inputs: InputSettings
     split: SplitSettings
     structure: StructureSettings
     training: TrainingSettings

@@ -19,7 +19,7 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +73,14 @@ class Dataset:
     @property
     def output_names(self) -> list[str]:
         return output_names(self.horizon)
+
+    def with_features(self, names: Sequence[str]) -> Dataset:
+        """The same samples with only ``names`` as inputs, in that order."""
+        missing = [n for n in names if n not in self.features]
+        if missing:
+            raise InputError(f"{self.path}: dataset has no feature(s) {', '.join(missing)}")
+        columns = [self.features.index(n) for n in names]
+        return replace(self, features=tuple(names), inputs=self.inputs[:, columns])
 
     def subset(self, rows: NDArray[np.int64] | NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
         return self.inputs[rows], self.targets[rows]

@@ -15,7 +15,9 @@ the trainings that were there.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -23,9 +25,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hevmpc.learn.config import TrainConfig
+from hevmpc.learn.config import TrainConfig, load_train_config
 from hevmpc.learn.dataset import Dataset, Split, split_by_drive
-from hevmpc.learn.network import Network, minmax_normalisation
+from hevmpc.learn.features import paper_features, parse_features
+from hevmpc.learn.network import POLICY_JSON, Network, minmax_normalisation
 
 FloatArray = NDArray[np.float64]
 
@@ -65,23 +68,97 @@ def training_budget(config: TrainConfig) -> int:
     return len(s.structures()) * s.trainings_per_structure * config.training.max_epochs
 
 
-def train_policy(
+def select_inputs(dataset: Dataset, config: TrainConfig) -> Dataset:
+    """The dataset with the features ``config.inputs`` asks for as inputs."""
+    spec = config.inputs.features
+    if spec == "all":
+        return dataset
+    names = paper_features(dataset.horizon) if spec == "paper" else list(spec)
+    parse_features(names)
+    return dataset.with_features(names)
+
+
+def train_network(
     dataset: Dataset,
     config: TrainConfig,
     *,
     on_epoch: Callable[[int], None] | None = None,
 ) -> TrainResult:
-    """Search the structures, train, and return the chosen network with its report.
+    """Select the inputs, search the structures, train, and return the chosen network.
 
     ``on_epoch(n)`` is called with the number of epochs just done (for a progress bar).
     """
     from hevmpc.learn.training import torch_threads
 
     with torch_threads(config.training.threads):
-        return _train_policy(dataset, config, on_epoch)
+        return _train_network(select_inputs(dataset, config), config, on_epoch)
 
 
-def _train_policy(
+@contextmanager
+def _progress_bar(total: int, enabled: bool) -> Iterator[Callable[[int], None] | None]:
+    """A rich bar (epochs done of the budget, rate, time left) when enabled; otherwise nothing."""
+    if not enabled:
+        yield None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        ProgressColumn,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+    from rich.text import Text
+
+    class RateColumn(ProgressColumn):
+        def render(self, task) -> Text:  # type: ignore[no-untyped-def]
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed:.1f} epochs/s" if speed else "-- epochs/s")
+
+    columns = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), RateColumn(), TimeRemainingColumn())
+    with Progress(*columns, transient=True) as progress:
+        task = progress.add_task("train", total=total)
+        yield lambda n: progress.advance(task, n)
+
+
+def train_policy(
+    data: str | Path,
+    out: str | Path,
+    *,
+    config: TrainConfig | str | Path | None = None,
+    quick: bool = False,
+    seed: int | None = None,
+    force: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """What `hevmpc train` does: dataset folder in, POLICY_DIR out (whole or not at all).
+
+    ``config`` is a TrainConfig, a TOML file merged over the defaults, or None (defaults);
+    ``quick`` applies its [quick] budget, ``seed`` replaces its seed. Returns policy.json.
+    """
+    from hevmpc.errors import InputError
+    from hevmpc.learn.dataset import load_dataset
+    from hevmpc.outputs import atomic_output_dir, check_output_dir
+
+    out = Path(out)
+    check_output_dir(out, force=force)
+    settings = config if isinstance(config, TrainConfig) else load_train_config(config)
+    if quick:
+        settings = settings.quick_variant()
+    if seed is not None:
+        if seed < 0:
+            raise InputError(f"--seed {seed}: must be non-negative")
+        settings = settings.with_seed(seed)
+    dataset = load_dataset(data)
+    with _progress_bar(training_budget(settings), progress) as advance:
+        result = train_network(dataset, settings, on_epoch=advance)
+    with atomic_output_dir(out, force=force) as tmp:
+        write_policy(tmp, dataset, settings, result)
+    meta: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())
+    return meta
+
+
+def _train_network(
     dataset: Dataset, config: TrainConfig, on_epoch: Callable[[int], None] | None
 ) -> TrainResult:
     from hevmpc.learn.training import Problem, train_one
@@ -217,10 +294,31 @@ def policy_info(dataset: Dataset, config: TrainConfig, result: TrainResult) -> d
             },
             "code_version": dataset.meta.get("code_version"),
         },
-        "hyperparameters": config.model_dump(mode="json"),
+        "validation_error": result.errors["validation_mse"],
+        "test_error": result.errors["test_mse"],
+        "hyperparameters": table_one(dataset, config, result),
+        "training_config": config.model_dump(mode="json"),
         "errors": result.errors,
         "structure_search": result.structure_search,
         "code_version": __version__,
+    }
+
+
+def table_one(dataset: Dataset, config: TrainConfig, result: TrainResult) -> dict[str, Any]:
+    """The paper's Table I for this training, plus what it leaves implicit."""
+    s, t = config.structure, config.training
+    return {
+        "training_times_for_one_nn": s.trainings_per_structure,
+        "maximum_structure_change": s.max_growth,
+        "number_of_data_set": dataset.n_samples,
+        "number_of_layers": len(s.initial_hidden),
+        "epochs": t.max_epochs,
+        "initial_neurons": list(s.initial_hidden),
+        "growth_step": list(s.growth_step),
+        "chosen_neurons": result.network.hidden_layers,
+        "optimizer": t.optimizer,
+        "seed": t.seed,
+        "inputs": list(result.network.features),
     }
 
 
