@@ -133,7 +133,8 @@ class ControllerProcess:
 
     def output(self) -> str:
         """The end of the process's stderr so far."""
-        self._stderr.flush()
+        if not self._stderr.closed:
+            self._stderr.flush()
         try:
             text = self.stderr_path.read_bytes().decode("utf-8", "replace")
         except OSError:
@@ -150,10 +151,9 @@ class ControllerProcess:
             returncode = self._proc.wait(timeout=EXIT_WAIT_S)
         except subprocess.TimeoutExpired:
             returncode = None
+        output = self.output()
         self.kill()
-        return ControllerFault(
-            kind, f"{self.label}: {_describe_exit(returncode)} during {what}", self.output()
-        )
+        return ControllerFault(kind, f"{self.label}: {_describe_exit(returncode)} during {what}", output)
 
     def _read_doubles(self, n: int, what: str) -> FloatArray:
         size = 8 * n
