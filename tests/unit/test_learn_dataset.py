@@ -162,3 +162,20 @@ def test_feature_names() -> None:
     scalars = {"soc": np.array([0.5, 0.6, 0.7]), "speed_mps": np.array([1.0, 2.0, 3.0])}
     x = feature_matrix(extractor.names, scalars, windows)
     np.testing.assert_array_equal(x[1], [0.6, 4.0, 5.0, 2.0, 6.0, -1.0])
+
+
+def test_episodes_of_one_drive_are_distinct_samples_in_one_set(tmp_path, frame_meta) -> None:
+    frame, meta = frame_meta
+    again = frame.assign(soc=frame["soc"] + 0.01, episode=1)
+    both = pd.concat([frame.assign(episode=0), again], ignore_index=True)
+    write_dataset(tmp_path / "ds", both, meta)
+    ds = load_dataset(tmp_path / "ds")
+    assert ds.n_samples == 2 * len(frame)
+    split = split_by_drive(ds, 0.2, 0.2, np.random.default_rng(0))
+    for rows in (split.train, split.validation, split.test):
+        drives = set(ds.drive_id[rows].tolist())
+        assert np.sum(np.isin(ds.drive_id, list(drives))) == rows.size  # both episodes of each drive
+    doubled = pd.concat([both, both.iloc[[3]]])
+    write_dataset(tmp_path / "d", doubled, meta)
+    with pytest.raises(InputError, match="episode=0 step=3 appears twice"):
+        load_dataset(tmp_path / "d")

@@ -7,7 +7,7 @@ trained on) and ``solve_us``, plus a ``dataset.json`` with at least ``features``
 order), ``horizon``, ``config``, ``vehicle``, ``code_version`` and ``hash``.
 
 ``hash`` identifies the samples: SHA-256 over every column except ``solve_us`` (the only one
-allowed to differ between two runs of one configuration), rows in (drive_id, step) order; see
+allowed to differ between two runs of one configuration), rows in (drive_id[, episode], step) order; see
 ``samples_hash``. ``load_dataset`` recomputes it as ``content_hash`` and reports both, so a
 policy names the data it was trained on even if a writer hashed differently.
 """
@@ -33,7 +33,9 @@ from hevmpc.learn.features import output_names, parse_features
 DATASET_JSON = "dataset.json"
 REQUIRED_META = ("features", "horizon", "config", "vehicle", "code_version", "hash")
 STATUS_OK = "ok"
-BOOK_COLUMNS = ("drive_id", "step", "status", "solve_us")
+EPISODE = "episode"
+"""Optional column: one drive run from several initial SOCs gives one episode each; a sample is
+then identified by (drive_id, episode, step). All episodes of a drive go to the same split."""
 SAMPLES_FILE = "samples.parquet"
 
 FloatArray = NDArray[np.float64]
@@ -41,7 +43,7 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Dataset:
-    """The trainable ("ok") samples of a dataset folder, in (drive_id, step) order."""
+    """The trainable ("ok") samples of a dataset folder, in (drive_id[, episode], step) order."""
 
     path: Path
     features: tuple[str, ...]
@@ -86,19 +88,23 @@ class Dataset:
         return self.inputs[rows], self.targets[rows]
 
 
+def sample_key(frame: pd.DataFrame) -> list[str]:
+    """The columns that identify a sample: drive_id, episode (if present), step."""
+    return ["drive_id", EPISODE, "step"] if EPISODE in frame.columns else ["drive_id", "step"]
+
+
 def samples_hash(frame: pd.DataFrame, features: Sequence[str], horizon: int) -> str:
     """SHA-256 of the samples without ``solve_us``, independent of row order and file split."""
-    columns = ["drive_id", "step", *features, *output_names(horizon), "status"]
-    ordered = frame.assign(drive_id=frame["drive_id"].astype(str)).sort_values(
-        ["drive_id", "step"], kind="stable"
-    )
+    key = sample_key(frame)
+    columns = [*key, *features, *output_names(horizon), "status"]
+    ordered = frame.assign(drive_id=frame["drive_id"].astype(str)).sort_values(key, kind="stable")
     digest = hashlib.sha256()
     for name in columns:
         digest.update(name.encode())
         values = ordered[name]
         if name in ("drive_id", "status"):
             digest.update("\x1f".join(values.astype(str).tolist()).encode())
-        elif name == "step":
+        elif name in ("step", EPISODE):
             digest.update(np.ascontiguousarray(values.to_numpy(dtype=np.int64)).tobytes())
         else:
             digest.update(np.ascontiguousarray(values.to_numpy(dtype=np.float64)).tobytes())
@@ -172,18 +178,19 @@ def load_dataset(path: str | Path) -> Dataset:
             raise InputError(
                 f"{file}: row {row_in_file}, column {numeric[col]}: not finite ({values[row, col]})"
             )
-        frames.append(frame[required].assign(_file=file.name))
+        kept = [*required, EPISODE] if EPISODE in frame.columns else required
+        frames.append(frame[kept].assign(_file=file.name))
     data = pd.concat(frames, ignore_index=True)
     data["drive_id"] = data["drive_id"].astype(str)
-    duplicated = data.duplicated(["drive_id", "step"])
+    key = sample_key(data)
+    duplicated = data.duplicated(key)
     if duplicated.any():
         first = data[duplicated].iloc[0]
-        raise InputError(
-            f"{path / first['_file']}: sample drive_id={first['drive_id']} step={first['step']} appears twice"
-        )
+        which = " ".join(f"{k}={first[k]}" for k in key)
+        raise InputError(f"{path / first['_file']}: sample {which} appears twice")
     content_hash = samples_hash(data, features, horizon)
     rows_total = len(data)
-    data = data[data["status"].astype(str) == STATUS_OK].sort_values(["drive_id", "step"], kind="stable")
+    data = data[data["status"].astype(str) == STATUS_OK].sort_values(key, kind="stable")
     if data.empty:
         raise InputError(f"{path}: no sample with status {STATUS_OK!r}")
     return Dataset(
