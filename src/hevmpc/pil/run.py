@@ -48,7 +48,7 @@ DEFAULT_TIMEOUT_S = 20.0
 """Per reply of a controller process (QEMU runs the NMPC at a few ms a step)."""
 COUNT_TIMEOUT_FACTOR = 60.0
 """A step under instruction logging runs about that much slower."""
-DEFAULT_COUNT_STEPS = 20
+DEFAULT_COUNT_STEPS = 50
 CLOCK_HZ = 1.5e9
 """The paper's MicroAutoBox III: ARM Cortex-A9 at 1.5 GHz."""
 ASSUMED_IPC = 1.0
