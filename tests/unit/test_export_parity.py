@@ -56,6 +56,7 @@ def test_c_export_matches_the_python_network(policy_dir, tmp_path, vehicle) -> N
     np.testing.assert_allclose(c_policy(x), python, rtol=0, atol=1e-9)
     report = json.loads((out / "export.json").read_text())
     assert report["parity"]["passed"] and report["parity"]["samples"] == 1000
+    assert report["weights_sha256"] == json.loads((policy_dir / "policy.json").read_text())["weights_sha256"]
 
 
 def test_onnx_export_matches_the_python_network(policy_dir, tmp_path, vehicle) -> None:

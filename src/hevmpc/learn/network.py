@@ -240,7 +240,6 @@ _DERIVED_KEYS = frozenset(
         "activation",
         "normalisation",
         "weights_file",
-        "weights_sha256",
     }
 )
 
