@@ -62,10 +62,6 @@ class Reply:
     state: FloatArray
 
 
-def _no_core_dumps() -> None:
-    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-
-
 def _describe_exit(returncode: int | None) -> str:
     if returncode is None:
         return "did not exit"
@@ -110,11 +106,14 @@ class ControllerProcess:
                 env=dict(env) if env is not None else None,
                 pass_fds=tuple(pass_fds),
                 start_new_session=True,
-                preexec_fn=_no_core_dumps,
             )
         except OSError as exc:
             self._stderr.close()
             raise ControllerFault("crashed", f"{label}: cannot start {self.command[0]} ({exc})") from None
+        # no core dumps (QEMU would write the guest's into the working directory); set before the
+        # process is asked anything, so before any fault it could have
+        with contextlib.suppress(OSError, ProcessLookupError):
+            resource.prlimit(self._proc.pid, resource.RLIMIT_CORE, (0, 0))
         assert self._proc.stdin is not None and self._proc.stdout is not None
         self._in = self._proc.stdin.fileno()
         self._out = self._proc.stdout.fileno()

@@ -299,7 +299,9 @@ def truncate(cycle: Cycle, steps: int | None) -> Cycle:
 
 
 def _environment(with_fault: bool) -> dict[str, str]:
-    env = dict(os.environ)
+    """The environment of a controller process: without QEMU_* settings (QEMU_LOG,
+    QEMU_SINGLESTEP... would change the run), and without the fault hook unless asked."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("QEMU_")}
     if not with_fault:
         env.pop(FAULT_VARIABLE, None)
     return env
