@@ -15,8 +15,13 @@ from hevmpc.learn.features import paper_features
 from hevmpc.learn.network import random_network
 from hevmpc.pil import c_harness, counting, run_pil, toolchain
 from hevmpc.pil.cli import pil_command
+from hevmpc.pil.controllers import controller
+from hevmpc.pil.process import ControllerProcess
 from hevmpc.pil.protocol import Layout
 from hevmpc.pil.run import truncate
+from hevmpc.policies.base import Observation, Preview
+from hevmpc.sim.simulator import preview_windows
+from hevmpc.vehicle.plant import Plant
 
 HORIZON = 10
 STEPS = 90
@@ -105,6 +110,61 @@ def test_pil_json_and_instruction_counts(report) -> None:
     assert means["nmpc"] > 10 * max(means["rule"], means["dnn"])
     assert (out / "src" / "nmpc" / "pil_nmpc_casadi.c").is_file()
     assert (out / "src" / "dnn" / "hevmpc_policy.c").is_file()
+
+
+def observations_at(vehicle, cycle_name: str, soc: float, horizon: int, every: int):
+    """Observations of a cycle at a given SOC, built as the simulator builds them."""
+    demand = vehicle.demand(standard_cycle(cycle_name))
+    drive = Plant(vehicle).prepare(demand)
+    windows = preview_windows(demand, horizon)
+    for k in range(0, demand.n_steps, every):
+        yield Observation(
+            k,
+            soc,
+            float(demand.speed_mps[k]),
+            float(demand.accel_mps2[k]),
+            drive.td[k],
+            drive.wm[k],
+            drive.we[k],
+            float(demand.engine_max_torque_nm[k]),
+            float(demand.motor_max_torque_nm[k]),
+            drive.moving[k],
+            Preview(windows, k),
+        )
+
+
+@needs_gcc
+@pytest.mark.parametrize("name", ["rule", "dnn", "nmpc"])
+def test_ports_equal_the_python_policies_up_to_the_soc_bounds(name, vehicle, policy_dir, tmp_path) -> None:
+    ctrl = controller(name, vehicle, policy_dir)
+    chain = toolchain.toolchain("host")
+    built = toolchain.build(chain, ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources)
+    python = ctrl.python_policy
+    model = vehicle.control_model
+    worst, decided = 0.0, 0
+    with ControllerProcess(
+        [str(built.binary)], ctrl.layout, stderr_path=tmp_path / "stderr", cwd=tmp_path, timeout_s=20
+    ) as process:
+        process.reset()
+        python.reset()
+        for soc in (
+            model.soc_lower,
+            model.soc_lower + 2e-4,
+            0.47,
+            0.6,
+            model.soc_upper - 2e-4,
+            model.soc_upper,
+        ):
+            for obs in observations_at(vehicle, "wltc3", soc, ctrl.horizon, every=11):
+                reply = process.step(ctrl.layout.pack_observation(obs))
+                decision = python.decide(obs)
+                worst = max(worst, abs(reply.u - decision.u))
+                assert reply.fallback == decision.fallback, (soc, obs.step)
+                decided += obs.moving and obs.demand_torque_nm > 0
+    assert decided > 500
+    assert worst <= ctrl.tolerance, worst
+    if name == "dnn":  # the safety layer's projection and the OOD guard both acted
+        assert python.projections > 0 and python.fallbacks > 0
 
 
 LOOP_CONTROLLER = r"""
