@@ -60,8 +60,8 @@ def test_dp_step_is_the_plant_step(vehicle):
                 ]
             )
         )
-        index = int(rng.integers(len(problem.tables.split)))
-        u = float(problem.tables.split[index])
+        index = int(rng.integers(problem.tables.split.shape[1]))
+        u = float(problem.tables.split[k, index])
         r = plant.step(drive, k, soc, u)
         soc_next, fuel_g, power_w = problem.step(k, soc, index)
         if kinds[k] == TRACTION:
@@ -84,7 +84,7 @@ def _brute_force(problem: DpProblem, soc0: float) -> tuple[FloatArray, FloatArra
     tables = problem.tables
     b = problem.battery
     traction = np.flatnonzero(tables.kind == TRACTION)
-    seqs = np.array(list(itertools.product(range(len(tables.split)), repeat=len(traction))))
+    seqs = np.array(list(itertools.product(range(tables.split.shape[1]), repeat=len(traction))))
     soc = np.full(len(seqs), soc0)
     cost = np.zeros(len(seqs))
     ok = np.ones(len(seqs), dtype=bool)
@@ -119,11 +119,14 @@ def test_dp_equals_brute_force(vehicle, method, penalty, soc0):
     order = np.argsort(cost)
     best = cost[order[0]]
     assert np.isfinite(best)
-    assert cost[order[1]] - best > 1e-3  # a unique optimum, clear of the grid error
     result = problem.solve(soc0)
     traction = problem.tables.kind == TRACTION
-    dp_seq = np.rint(result.u[traction] * (len(problem.tables.split) - 1)).astype(int)
-    assert dp_seq.tolist() == seqs[order[0]].tolist()
+    grid = problem.tables.split[traction]
+    dp_seq = np.argmin(np.abs(grid - result.u[traction][:, None]), axis=1)
+    if cost[order[1]] - best > 1e-3:  # a unique optimum, clear of the grid error: the same sequence
+        assert dp_seq.tolist() == seqs[order[0]].tolist()
+    else:  # near-ties: the DP's sequence is one of the enumeration's best
+        assert cost[np.flatnonzero((seqs == dp_seq).all(axis=1))[0]] - best < 1e-3
     assert float(np.sum(result.fuel_g)) + result.terminal_cost_g == pytest.approx(best, rel=1e-12)
     assert result.cost_to_go_start_g == pytest.approx(best, abs=1e-2)
     if soc0 < 0.41:

@@ -177,7 +177,9 @@ class StepTables:
     kind: NDArray[np.int8]
     """STANDSTILL, BRAKING or TRACTION."""
     split: FloatArray
-    """The split grid u, (m,)."""
+    """The split grid of each step, (n, m): m points spanning the splits the engine and motor
+    torque limits allow (the whole [0, 1] where they do not bind), so a narrow window of
+    feasible splits is never missed between grid points."""
     demand_torque_nm: FloatArray
     fuel_g: FloatArray
     """Fuel over the step for each split (traction), (n, m); 0 elsewhere."""
@@ -200,10 +202,16 @@ def build_tables(vehicle: Vehicle, cycle: Cycle, model: DpModel, split_points: i
     td = d.demand_torque_nm
     traction = d.moving & (td > 0)
     braking = d.moving & (td <= 0)
-    split = np.linspace(0.0, 1.0, split_points)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u_lo = np.where(traction, np.clip(1.0 - d.motor_max_torque_nm / td, 0.0, 1.0), 0.0)
+        u_hi = np.where(traction, np.clip(d.engine_max_torque_nm / td, 0.0, 1.0), 1.0)
+    narrow = u_lo < u_hi
+    u_lo, u_hi = np.where(narrow, u_lo, 0.0), np.where(narrow, u_hi, 1.0)
+    unit = np.linspace(0.0, 1.0, split_points)
+    split = u_lo[:, None] + (u_hi - u_lo)[:, None] * unit[None, :]
 
     # the plant's torque window for the motor, and its clip of the request (plant.Plant.step)
-    tm_req = (1.0 - split)[None, :] * td[:, None]
+    tm_req = (1.0 - split) * td[:, None]
     lo = np.maximum(td - d.engine_max_torque_nm, -d.motor_max_generator_torque_nm)
     hi = np.minimum(td, d.motor_max_torque_nm)
     shortfall = traction & (lo > hi)

@@ -68,7 +68,7 @@ class DpPolicy(Policy):
         index, _ = self.problem.best_split(k, obs.soc, j_next)
         if index == NO_DECISION:
             return _ENGINE_ONLY
-        return Decision(self._split[index])
+        return Decision(self._split[k][index])
 
     def describe(self) -> dict[str, object]:
         s = self.problem.settings

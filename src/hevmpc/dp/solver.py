@@ -500,7 +500,7 @@ class DpProblem:
         power = np.zeros(n)
         soc[0] = soc0
         infeasible = 0
-        last = len(self.tables.split) - 1
+        last = self.tables.split.shape[1] - 1
         for k in range(n):
             index = NO_DECISION
             if self.tables.kind[k] == TRACTION:
@@ -509,7 +509,7 @@ class DpProblem:
                 if index == NO_DECISION:
                     infeasible += 1
                     index = last  # engine only, the simulator's fallback too
-                u[k] = self.tables.split[index]
+                u[k] = self.tables.split[k, index]
             soc[k + 1], fuel[k], power[k] = self.step(k, soc[k], index)
         return soc, u, fuel, power, infeasible
 
