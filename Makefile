@@ -32,12 +32,16 @@ pil-deps:
 test: lint pil-deps
 	$(PY) -m pytest -q
 
+# the default study end to end (stages already computed in runs/default are reused)
 demo: setup
-	$(VENV)/bin/hevmpc simulate --cycle wltc3 --strategy rule --out runs/demo/rule-wltc3 --force
-	$(VENV)/bin/hevmpc simulate --cycle wltc3 --strategy ecms --out runs/demo/ecms-wltc3 --force
+	$(VENV)/bin/hevmpc run --out runs/default
 
-bench: setup
+bench: setup pil-deps
 	$(PY) benchmarks/bench_simulator.py
+	$(PY) benchmarks/bench_dp.py
+	$(PY) benchmarks/bench_nmpc.py
+	$(PY) benchmarks/bench_inference.py
+	$(PY) benchmarks/bench_pil.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

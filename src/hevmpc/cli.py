@@ -191,11 +191,13 @@ def _register_optional_commands() -> None:
     from hevmpc.dp.cli import dp_command
     from hevmpc.export.cli import export_command
     from hevmpc.learn.cli import train_command
+    from hevmpc.pil.cli import pil_command
 
     app.command("dp")(dp_command)
     app.command("collect")(collect_command)
     app.command("train")(train_command)
     app.command("export")(export_command)
+    app.command("pil")(pil_command)
     app.add_typer(route_app, name="route", help="Repeated-route drives with the SUMO traffic simulator.")
 
 

@@ -59,6 +59,17 @@ class EvaluateConfig(_Section):
     soc0: float
 
 
+class PilConfig(_Section):
+    enabled: bool
+    """Run the processor-in-the-loop stage (needs arm-linux-gnueabihf-gcc and qemu-arm)."""
+    target: Literal["host", "cortex-a9"]
+    cycle: str
+    steps: int = Field(ge=1)
+    """The first steps of the cycle."""
+    count_steps: int = Field(ge=0)
+    """Steps whose executed instructions are counted."""
+
+
 class QuickConfig(_Section):
     n_drives: int
     dp_soc_points: int
@@ -67,6 +78,7 @@ class QuickConfig(_Section):
     collect_min_samples: int
     train_quick: bool
     standard_cycles: list[str]
+    pil_steps: int
 
 
 class StudyConfig(_Section):
@@ -76,6 +88,7 @@ class StudyConfig(_Section):
     collect: CollectConfig
     train: TrainConfig
     evaluate: EvaluateConfig
+    pil: PilConfig
     quick: QuickConfig
 
     def quick_version(self) -> StudyConfig:
@@ -92,6 +105,7 @@ class StudyConfig(_Section):
                 ),
                 "train": self.train.model_copy(update={"quick": q.train_quick}),
                 "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),
+                "pil": self.pil.model_copy(update={"steps": q.pil_steps}),
             }
         )
 

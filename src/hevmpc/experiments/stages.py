@@ -115,6 +115,29 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     return {"runs": len(results)}
 
 
+def _pil(ctx: StageContext) -> dict[str, Any]:
+    from hevmpc.cycles.cycle import Cycle
+    from hevmpc.cycles.registry import resolve_cycle
+    from hevmpc.pil.run import run_pil
+
+    c = ctx.config.pil
+    full = resolve_cycle(c.cycle)
+    n = min(c.steps, full.n_steps)
+    cycle = Cycle.from_arrays(f"{full.name}-first-{n}s", full.time_s[: n + 1], full.speed_mps[: n + 1])
+    strategies = [s for s in ("rule", "dnn", "nmpc") if s in ctx.config.evaluate.strategies]
+    report = run_pil(
+        cycle,
+        strategies,
+        target=c.target,
+        policy_dir=ctx.inputs["train"] / POLICY_DIR if "train" in ctx.inputs else None,
+        count_steps=c.count_steps,
+        output_dir=ctx.out_dir,
+        progress=progress_enabled(ctx.quiet),
+    )
+    report.save(ctx.out_dir)
+    return {"matches_host": report.to_json()["matches_host"]}
+
+
 def _report(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.reports.report import build_report
 
@@ -127,12 +150,14 @@ def _report(ctx: StageContext) -> dict[str, Any]:
     if "train" in ctx.inputs:
         figures += sorted((ctx.inputs["train"] / POLICY_DIR).glob("*.png"))
         policy = json.loads((ctx.inputs["train"] / POLICY_DIR / "policy.json").read_text())
+    pil = json.loads((ctx.inputs["pil"] / "pil.json").read_text()) if "pil" in ctx.inputs else None
     index = build_report(
         ctx.out_dir / "report",
         results,
         evaluation / "traces",
         extra_figures=figures,
         policy=policy,
+        pil=pil,
         run_info={"code version": code_version(), "strategies": ", ".join(ctx.config.evaluate.strategies)},
     )
     return {"index": str(index.relative_to(ctx.out_dir))}
@@ -177,5 +202,18 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             "every strategy on every drive",
         )
     )
-    stages.append(Stage("report", ("evaluate", *upstream), lambda c: {}, _report, "tables and figures"))
+    report_inputs = ["evaluate", *upstream]
+    if config.pil.enabled and strategies & {"rule", "dnn", "nmpc"}:
+        pil_inputs = ("train",) if "dnn" in strategies else ()
+        stages.append(
+            Stage(
+                "pil",
+                pil_inputs,
+                lambda c: {**c.pil.model_dump(), "strategies": c.evaluate.strategies},
+                _pil,
+                f"processor-in-the-loop on {config.pil.target}",
+            )
+        )
+        report_inputs.append("pil")
+    stages.append(Stage("report", tuple(report_inputs), lambda c: {}, _report, "tables and figures"))
     return stages

@@ -1,0 +1,76 @@
+"""The paper's study end to end on the --quick budget: every stage, table and figure."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "hevmpc.cli", "run", "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out, r.stdout
+
+
+def test_every_stage_ran_and_the_report_is_there(quick_run):
+    out, stdout = quick_run
+    stages = sorted(p.name for p in (out / "stages").iterdir())
+    assert stages == ["collect", "dp", "drives", "evaluate", "pil", "report", "train"]
+    index = out / "stages" / "report" / "report" / "index.html"
+    assert f"report: {index}" in stdout
+    page = index.read_text()
+    for title in ("Table I", "Table II", "Table III", "Headline", "Beside the paper", "PIL cortex-a9"):
+        assert title in page
+    assert "<img src='data:image/png;base64," in page  # self-contained
+    report = out / "stages" / "report" / "report"
+    for figure in (
+        "drives.png",
+        "costtogo.png",
+        "lambda.png",
+        "fig_drive_trained.png",
+        "fig_drive_untrained.png",
+        "fig_engine_points_trained.png",
+        "fig_fuel_rate_boxplot.png",
+    ):
+        assert (report / figure).exists(), figure
+    assert (report / "report.md").exists()
+
+
+def test_results_cover_every_strategy_and_set(quick_run):
+    out, _ = quick_run
+    results = json.loads((out / "stages" / "evaluate" / "results.json").read_text())
+    assert {r["strategy"] for r in results} == {"rule", "ecms", "nmpc", "dnn", "dp"}
+    assert {r["set"] for r in results} == {"trained", "untrained", "standard"}
+    by_cycle = {}
+    for r in results:
+        by_cycle.setdefault(r["cycle"], {})[r["strategy"]] = r
+    for cycle, runs in by_cycle.items():
+        dp = runs["dp"]["fuel_kg_soc_corrected"]
+        for name in ("nmpc", "dnn", "rule", "ecms"):
+            assert runs[name]["fuel_kg_soc_corrected"] >= dp * (1 - 5e-3), (cycle, name)
+        assert runs["dnn"]["constraint_violations"] == 0, cycle
+    pil = json.loads((out / "stages" / "pil" / "pil.json").read_text())
+    assert pil["target"] == "cortex-a9" and pil["matches_host"] is True
+    assert set(pil["strategies"]) == {"rule", "dnn", "nmpc"}
+
+
+def test_rerun_reuses_every_stage(quick_run):
+    out, _ = quick_run
+    r = subprocess.run(
+        [sys.executable, "-m", "hevmpc.cli", "run", "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("up to date") == 7
