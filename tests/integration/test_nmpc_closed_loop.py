@@ -1,5 +1,6 @@
-"""The NMPC in the closed loop on a short drive (the first 200-300 s of UDDS): bounds, no
-violations, repeatability, solver agreement, never better than the DP, faults never stop it."""
+"""The NMPC in the closed loop on a short drive (the first 200-300 s of UDDS), with each
+prediction model: bounds, no violations, repeatability, solver agreement, never better than the
+DP, faults never stop it."""
 
 from __future__ import annotations
 
@@ -12,10 +13,16 @@ import pytest
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.standard import standard_cycle
+from hevmpc.dp import default_dp_settings, solve_dp
 from hevmpc.policies import make_policy
 from hevmpc.policies.nmpc import NmpcPolicy
-from hevmpc.policies.nmpc_settings import default_nmpc_settings
+from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.sim.simulator import simulate
+
+MODELS = ("polynomial", "smooth")
+DP_RESOLUTION = 1e-4
+"""Relative fuel by which the DP on its grids (SOC 0.00025, u 0.01 apart) can miss the optimum
+that a continuous split reaches."""
 
 
 def udds_head(seconds: int) -> Cycle:
@@ -23,21 +30,26 @@ def udds_head(seconds: int) -> Cycle:
     return Cycle.from_arrays(f"udds-{seconds}", udds.time_s[: seconds + 1], udds.speed_mps[: seconds + 1])
 
 
+def with_model(model: str) -> NmpcSettings:
+    return default_nmpc_settings().model_copy(update={"model": model})
+
+
 @pytest.fixture(scope="module")
 def short() -> Cycle:
     return udds_head(300)
 
 
+@pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("soc0", [0.45, 0.6, 0.75])
-def test_closed_loop_in_bounds_without_violations_or_fallbacks(vehicle, short, soc0):
-    t = simulate(short, make_policy("nmpc", vehicle), soc0=soc0)
+def test_closed_loop_in_bounds_without_violations_or_fallbacks(vehicle, short, soc0, model):
+    t = simulate(short, NmpcPolicy(vehicle, settings=with_model(model)), soc0=soc0)
     u = t["u_request"]
     assert np.all(np.isfinite(u)) and np.all((u >= 0.0) & (u <= 1.0))
     s = t.summary()
     assert s["constraint_violations"] == 0 and s["fallbacks"] == 0
     b = vehicle.params.battery
     assert b.soc_lower <= s["soc_min"] and s["soc_max"] <= b.soc_upper
-    assert s["policy"]["name"] == "nmpc"
+    assert s["policy"]["name"] == "nmpc" and s["policy"]["model"] == model
 
 
 def test_repeated_runs_are_identical_and_reset_forgets(vehicle, short):
@@ -50,29 +62,41 @@ def test_repeated_runs_are_identical_and_reset_forgets(vehicle, short):
     assert np.array_equal(again["u_request"], a["u_request"])
 
 
-def test_solvers_agree_at_every_horizon(vehicle):
-    """Every solver gets the same NLP: the closed loops agree to the solvers' tolerance."""
+@pytest.mark.parametrize(("model", "u_tol", "fuel_rel"), [("polynomial", 1e-3, 1e-5), ("smooth", 5e-3, 5e-5)])
+def test_solvers_agree_at_every_horizon(vehicle, model, u_tol, fuel_rel):
+    """Every solver gets the same NLP: the closed loops agree to the solvers' tolerance (looser on
+    the smooth model, nonconvex in u, where a step's optimum is flatter)."""
     cycle = udds_head(150)
     for horizon in (10, 20, 30):
         runs = {
-            solver: simulate(cycle, NmpcPolicy(vehicle, horizon=horizon, solver=solver), horizon=horizon)
+            solver: simulate(
+                cycle,
+                NmpcPolicy(vehicle, horizon=horizon, solver=solver, settings=with_model(model)),
+                horizon=horizon,
+            )
             for solver in ("ipopt", "fatrop", "sqp")
         }
         ref = runs["ipopt"]
         for solver, t in runs.items():
             assert t.summary()["fallbacks"] == 0, solver
-            assert np.max(np.abs(t["u"] - ref["u"])) < 1e-3, solver
-            assert t.fuel_kg == pytest.approx(ref.fuel_kg, rel=1e-5), solver
+            assert np.max(np.abs(t["u"] - ref["u"])) < u_tol, solver
+            assert t.fuel_kg == pytest.approx(ref.fuel_kg, rel=fuel_rel), solver
 
 
+@pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("soc0", [0.45, 0.6, 0.75])
-def test_nmpc_never_beats_dp(vehicle, soc0):
-    """The DP is the optimum on the same plant; SOC-corrected, the NMPC cannot do better."""
+def test_nmpc_never_beats_dp(vehicle, soc0, model):
+    """The DP is the optimum on the same plant. The strict form: held to end at (or above) the
+    NMPC's final SOC, it burns no more fuel (to its grids' resolution). The SOC-corrected fuel
+    is no bound here: its rate for the SOC difference (LHV x 0.40) is not what the charge is worth
+    to the DP, and the NMPC on the smooth model is within 0.1 % of the DP."""
     cycle = udds_head(200)
-    dp = simulate(cycle, make_policy("dp", vehicle, cycle=cycle, soc0=soc0), soc0=soc0).summary()
-    nmpc = simulate(cycle, make_policy("nmpc", vehicle), soc0=soc0).summary()
-    assert dp["constraint_violations"] == 0
-    assert nmpc["fuel_kg_soc_corrected"] >= dp["fuel_kg_soc_corrected"]
+    nmpc = simulate(cycle, NmpcPolicy(vehicle, settings=with_model(model)), soc0=soc0).summary()
+    assert nmpc["fallbacks"] == 0 and nmpc["constraint_violations"] == 0
+    fine = default_dp_settings().model_copy(update={"final_soc_method": "hard", "soc_points": 1601})
+    dp = solve_dp(vehicle, cycle, soc0=soc0, soc_target=nmpc["soc_final"], settings=fine)
+    assert dp.soc_final >= nmpc["soc_final"] - 1e-9
+    assert nmpc["fuel_kg"] >= dp.fuel_kg * (1.0 - DP_RESOLUTION)
 
 
 def test_faults_never_stop_the_loop(vehicle, short):

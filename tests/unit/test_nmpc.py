@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from importlib import resources
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +27,7 @@ from hevmpc.policies.nmpc_solver import NmpcSolver
 from hevmpc.policies.rule import RulePolicy
 from hevmpc.policies.settings import default_settings
 from hevmpc.sim.simulator import preview_windows
+from hevmpc.vehicle.smooth_model import smooth_model
 
 HORIZON = 10
 G_PER_KG = 1000.0
@@ -129,7 +131,7 @@ def test_lambda_file_is_used(vehicle, tmp_path):
     path = tmp_path / "lambda.json"
     EquivalenceFactor("quadratic", -300.0, -1000.0, 0.6).to_json(path)
     p = NmpcPolicy(vehicle, horizon=2, lambda_file=path)
-    d = p.describe()
+    d: dict[str, Any] = p.describe()
     assert d["lambda_origin"] == f"file:{path}"
     assert d["lambda"]["lambda0"] == -300.0 and d["lambda"]["ka"] == -1000.0
 
@@ -138,6 +140,22 @@ def test_lambda_file_is_used(vehicle, tmp_path):
 def test_horizons(vehicle, horizon):
     p = NmpcPolicy(vehicle, horizon=horizon)
     assert p.horizon == horizon and p.describe()["horizon"] == horizon
+
+
+@pytest.mark.parametrize("model", ["polynomial", "smooth"])
+def test_the_settings_choose_the_model(vehicle, model, tmp_path):
+    settings = default_nmpc_settings().model_copy(update={"model": model})
+    p = NmpcPolicy(vehicle, horizon=2, settings=settings)
+    expected = vehicle.control_model if model == "polynomial" else smooth_model(vehicle)
+    assert p.problem.model is expected and p.problem.model_name == model
+    d: dict[str, Any] = p.describe()
+    assert d["model"] == model and d["settings"]["model"] == model
+    assert d["model_fit"]["fuel_rate_gps"]["rmse"] == expected.quality["fuel_rate_gps"].rmse
+    source = resources.files("hevmpc.policies").joinpath("default_nmpc.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(source.replace('model = "', 'model = "map', 1))
+    with pytest.raises(InputError, match=r"^.*bad.toml: model: "):
+        load_nmpc_settings(bad)
 
 
 # -- stage data -------------------------------------------------------------------------------------
@@ -171,14 +189,17 @@ def test_stage_data_rejects_a_preview_of_another_length(steps):
 # -- N = 1 is the instantaneous minimisation (ECMS) --------------------------------------------------
 
 
-def test_n1_is_the_instantaneous_minimisation_of_ecms(vehicle, steps):
+@pytest.mark.parametrize("model", ["polynomial", "smooth"])
+def test_n1_is_the_instantaneous_minimisation_of_ecms(vehicle, steps, model):
     """With N = 1 the NMPC minimises fuel + lambda dSOC over one step: ECMS's cost on the same
-    polynomial model at the matching factor s = -lambda LHV / (C Vc(SOC)). The NMPC's
-    continuous optimum is never worse than ECMS's grid optimum, and better by at most what one
-    grid cell can change the cost."""
-    m = vehicle.control_model
+    model at the matching factor s = -lambda LHV / (C Vc(SOC)). The NMPC's continuous optimum is
+    never worse than ECMS's grid optimum, and better by at most what one grid cell can change the
+    cost. The smooth model is nonconvex in u: the seed puts the solve in the best basin."""
+    settings = default_nmpc_settings().model_copy(update={"model": model})
     lam = EquivalenceFactor("quadratic", -320.0, 0.0, 0.6)
-    nmpc = NmpcPolicy(vehicle, horizon=1, equivalence_factor=lam)
+    nmpc = NmpcPolicy(vehicle, horizon=1, equivalence_factor=lam, settings=settings)
+    m = nmpc.problem.model
+    assert nmpc.problem.model_name == model
     one = Steps(vehicle, udds_head(300), 1)
     lhv_g = vehicle.params.engine.lower_heating_value_jpkg / G_PER_KG
     dt = vehicle.sample_time_s
@@ -191,6 +212,7 @@ def test_n1_is_the_instantaneous_minimisation_of_ecms(vehicle, steps):
             obs = one.obs(k, soc)
             s = -lam(soc) * lhv_g / (m.capacity_as * float(m.voc_v(soc)))
             ecms = EcmsPolicy(vehicle, base.model_copy(update={"equivalence_factor": s}))
+            ecms.model = m  # type: ignore[assignment]  # ECMS on the NMPC's model
             td, we, wm = obs.demand_torque_nm, obs.engine_speed_radps, obs.motor_speed_radps
 
             def cost(u, td=td, we=we, wm=wm, soc=soc):
@@ -231,6 +253,7 @@ def first_solved(policy: NmpcPolicy, steps: Steps, soc: float = 0.6) -> int:
 def test_iteration_limit_falls_back_to_the_shifted_plan_then_to_the_rule(vehicle, steps):
     policy = NmpcPolicy(vehicle, horizon=HORIZON)
     k = first_solved(policy, steps)
+    assert policy.last_step is not None and policy.last_step.solution is not None
     plan = policy.last_step.solution.u.copy()
     limited = with_changes(
         policy.settings, ipopt={"max_iterations": 1}, fatrop={"max_iterations": 1}, sqp={"max_iterations": 1}
@@ -250,6 +273,63 @@ def test_iteration_limit_falls_back_to_the_shifted_plan_then_to_the_rule(vehicle
     assert step.fallback and step.source == "rule"
     assert step.u == RulePolicy(vehicle).decide(steps.obs(k + HORIZON, 0.6)).u
     assert sum(policy.fallback_reasons.values()) == HORIZON
+
+
+def test_the_rescue_solver_answers_when_the_sqp_fails(vehicle, steps):
+    """An SQP step that is not accepted is solved again by the rescue solver from the same guess;
+    without a rescue the same step falls back."""
+    one_iteration = with_changes(default_nmpc_settings(), sqp={"max_iterations": 1})
+    policy = NmpcPolicy(vehicle, horizon=HORIZON, settings=one_iteration, solver="sqp")
+    assert policy.solver.rescue_name == "fatrop"
+    alone = NmpcPolicy(
+        vehicle,
+        horizon=HORIZON,
+        settings=with_changes(one_iteration, sqp={"max_iterations": 1, "rescue": "none"}),
+        solver="sqp",
+    )
+    rescued = 0
+    last = ""
+    for k in steps.driving()[:8]:
+        obs = steps.obs(k, 0.6)
+        policy.reset()
+        alone.reset()
+        step = policy.step(obs)
+        plain = alone.step(obs)
+        assert not step.fallback and step.solution is not None and step.solution.accepted
+        last = step.solution.rescued_from
+        if last:
+            rescued += 1
+            assert plain.fallback and plain.reason == last
+    assert rescued > 0
+    # counted per drive: reset forgets the earlier steps' rescues
+    assert policy.describe()["rescues"] == ({last: 1} if last else {})
+
+
+def test_the_seed_takes_the_cheapest_candidate(vehicle, steps):
+    """Cold start: each driving stage's guess is the grid's cheapest split from the SOC the
+    previous stages' seeds lead to."""
+    policy = NmpcPolicy(vehicle, horizon=HORIZON)
+    solver = policy.solver
+    k = steps.driving()[5]
+    stage = StageData.from_preview(Preview(steps.windows, k), HORIZON, 1e-6)
+    w = solver.initial_guess(0.6, stage)
+    grid = np.linspace(0.0, 1.0, policy.settings.seed_split_points)
+    lam = policy.problem.equivalence_factor
+    for j in range(HORIZON):
+        soc = float(w[2 * j])
+        solver._seed_stage(w, j, stage)
+        if not stage.driving[j]:
+            assert w[2 * j + 1] == 0.0
+            continue
+        u = stage.u_lower[j] + (stage.u_upper[j] - stage.u_lower[j]) * grid
+        costs = []
+        for uu in u:
+            nxt, fuel, power = (float(x) for x in solver.stage(soc, uu, stage.parameters[:, j]))
+            costs.append(fuel + lam(soc) * (nxt - soc) if power <= policy.problem.power_limit_w else np.inf)
+        assert w[2 * j + 1] == pytest.approx(u[int(np.argmin(costs))])
+        assert w[2 * j + 2] == pytest.approx(
+            float(solver.stage(soc, w[2 * j + 1], stage.parameters[:, j])[0])
+        )
 
 
 def test_infeasible_bounds_fall_back_to_the_rule(vehicle, steps):

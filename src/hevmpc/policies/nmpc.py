@@ -123,6 +123,8 @@ class NmpcPolicy(Policy):
             equivalence_factor=lam,
             soc_bounds=self.settings.soc_bounds,
             idle_split_weight_g=self.settings.idle_split_weight_g,
+            model=self.settings.model,
+            smooth=self.settings.smooth_model,
         )
         self.solver = NmpcSolver(self.problem, self.settings, solver)
         self._rule = RulePolicy(vehicle)
@@ -139,6 +141,7 @@ class NmpcPolicy(Policy):
         self._guess: Guess | None = None
         self.fallback_reasons: Counter[str] = Counter()
         """Fallback steps of the current drive, by reason."""
+        self.solver.rescues.clear()
         self.last_step: NmpcStep | None = None
 
     def decide(self, obs: Observation) -> Decision:
@@ -213,8 +216,10 @@ class NmpcPolicy(Policy):
         return {
             "name": self.name,
             "solver": self.solver.solver_name,
+            "rescue_solver": self.solver.rescue_name,
             "lambda_origin": self.lambda_origin,
             **self.problem.describe(),
             "settings": self.settings.model_dump(),
             "fallback_reasons": dict(self.fallback_reasons),
+            "rescues": dict(self.solver.rescues),
         }

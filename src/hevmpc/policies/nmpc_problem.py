@@ -1,8 +1,9 @@
 """The NMPC problem of the paper's Eq. 4, described as plain data.
 
 ``NmpcProblem`` holds everything that defines the optimal control problem: horizon, sample time,
-the control-oriented model (its coefficients), the equivalence factor lambda(SOC), the SOC and
-battery power bounds and the SOC-bound penalty. ``nmpc_solver.NmpcSolver`` builds a solver from
+the prediction model and which one it is (``polynomial``: the paper's Eq. 2 fit; ``smooth``: cubic
+B-splines of the plant's maps), the equivalence factor lambda(SOC), the SOC and battery power
+bounds and the SOC-bound penalty. ``nmpc_solver.NmpcSolver`` builds a solver from
 it once; per step only the parameters change: the initial SOC and, for each step of the horizon,
 the previewed demand (``StageData``).
 
@@ -17,7 +18,9 @@ Per step k of the horizon, with the preview's demand Td, shaft speeds we, wm and
 
 Battery power Pb = Pb(Tm, wm) (Eq. 2) <= P_max, SOC(k+1) = f(SOC(k), Pb) (Eq. 3), and the stage
 cost is fuel [g] + lambda(SOC(k)) (SOC(k+1) - SOC(k)) (Eq. 4 with Eq. 7's lambda). The model
-functions come from ``vehicle.control_model``; nothing here re-types an equation.
+functions come from ``vehicle.control_model`` or ``hevmpc.vehicle.smooth_model.smooth_model(vehicle)``,
+which have the same interface; the NLP is the same for both, and nothing here re-types an
+equation.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ from numpy.typing import NDArray
 
 from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.policies.base import Preview
-from hevmpc.policies.nmpc_settings import SocBoundSettings
+from hevmpc.policies.nmpc_settings import ModelName, SmoothModelSettings, SocBoundSettings
 from hevmpc.vehicle.control_model import ControlModel
+from hevmpc.vehicle.smooth_model import SmoothControlModel, smooth_model
 from hevmpc.vehicle.vehicle import Vehicle
 
 FloatArray = NDArray[np.float64]
@@ -48,6 +52,24 @@ STAGE_PARAMETERS: tuple[str, ...] = (
 )
 """Rows of ``StageData.parameters``, one column per step of the horizon."""
 
+PredictionModel = ControlModel | SmoothControlModel
+"""What the NMPC predicts with: fuel_rate_gps, battery_power_w, soc_next on floats, NumPy and
+CasADi symbols, and the battery's capacity and bounds."""
+
+
+def prediction_model(
+    vehicle: Vehicle, name: ModelName, smooth: SmoothModelSettings | None = None
+) -> PredictionModel:
+    """The named model of ``vehicle``: ``polynomial`` (``vehicle.control_model``) or ``smooth``
+    (built once per vehicle and options)."""
+    if name == "polynomial":
+        return vehicle.control_model
+    if name == "smooth":
+        if smooth is None:
+            return smooth_model(vehicle)
+        return smooth_model(vehicle, smoothing=smooth.smoothing, battery=smooth.battery)
+    raise ValueError(f"unknown NMPC model {name!r} (known: polynomial, smooth)")
+
 
 @dataclass(frozen=True)
 class NmpcProblem:
@@ -56,8 +78,10 @@ class NmpcProblem:
     horizon: int
     """N: steps of the prediction (and of the preview it needs)."""
     sample_time_s: float
-    model: ControlModel
-    """The control-oriented polynomials (Eqs. 2-3)."""
+    model: PredictionModel
+    """The control-oriented model (Eqs. 2-3): the polynomials or the smooth maps."""
+    model_name: ModelName
+    """Which model: ``polynomial`` or ``smooth``."""
     equivalence_factor: EquivalenceFactor
     """lambda(SOC), g per unit SOC (negative)."""
     soc_lower: float
@@ -78,6 +102,8 @@ class NmpcProblem:
         equivalence_factor: EquivalenceFactor,
         soc_bounds: SocBoundSettings,
         idle_split_weight_g: float,
+        model: ModelName = "polynomial",
+        smooth: SmoothModelSettings | None = None,
     ) -> NmpcProblem:
         if horizon < 1:
             raise ValueError(f"NMPC horizon must be at least 1, got {horizon}")
@@ -85,7 +111,8 @@ class NmpcProblem:
         return cls(
             horizon=horizon,
             sample_time_s=vehicle.sample_time_s,
-            model=vehicle.control_model,
+            model=prediction_model(vehicle, model, smooth),
+            model_name=model,
             equivalence_factor=equivalence_factor,
             soc_lower=battery.soc_lower,
             soc_upper=battery.soc_upper,
@@ -122,8 +149,15 @@ class NmpcProblem:
         )
 
     def describe(self) -> dict[str, Any]:
+        quality = self.model.quality
         return {
             "horizon": self.horizon,
+            "model": self.model_name,
+            "model_fit": {
+                key: {"rmse": q.rmse, "max_abs_error": q.max_abs_error, "unit": q.unit}
+                for key, q in quality.items()
+                if key.startswith(("fuel_rate_gps", "battery_power_w"))
+            },
             "sample_time_s": self.sample_time_s,
             "soc_lower": self.soc_lower,
             "soc_upper": self.soc_upper,

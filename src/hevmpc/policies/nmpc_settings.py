@@ -19,6 +19,8 @@ from hevmpc.errors import InputError
 
 SolverName = Literal["ipopt", "fatrop", "sqp"]
 SOLVER_NAMES: tuple[str, ...] = ("ipopt", "fatrop", "sqp")
+ModelName = Literal["polynomial", "smooth"]
+MODEL_NAMES: tuple[str, ...] = ("polynomial", "smooth")
 
 
 class _Frozen(BaseModel):
@@ -40,6 +42,14 @@ class SocBoundSettings(_Frozen):
     lower_backoff: float = Field(ge=0)
     """The NMPC keeps its predicted SOC this far above soc_lower: the polynomial model's
     battery power differs from the plant's maps, and the plant's bound must not be met."""
+
+
+class SmoothModelSettings(_Frozen):
+    smoothing: float = Field(gt=0, lt=0.5)
+    """Fraction of each map cell over which the B-spline rounds the plant's bilinear kinks
+    (CasADi's ``smooth_linear_frac``): more is smoother for the solver, further from the plant."""
+    battery: Literal["polynomial", "spline"]
+    """Vc(SOC), R(SOC): the control model's polynomials or splines of the plant's tables."""
 
 
 class IpoptSettings(_Frozen):
@@ -70,17 +80,27 @@ class SqpSettings(_Frozen):
     (interior point on the stage structure). qpOASES is left out: it prints a banner that no
     option silences."""
     max_iterations: int = Field(ge=1)
+    qp_max_iterations: int = Field(ge=1)
+    """Iteration limit of each qrqp QP (active-set changes). On an indefinite QP qrqp can cycle
+    to its limit; a low one makes such a step fail fast (and go to the rescue solver)."""
     tol_pr: float = Field(gt=0)
     """Primal infeasibility tolerance."""
     tol_du: float = Field(gt=0)
     """Dual infeasibility tolerance."""
     warm_start_multipliers: bool
     """Start from the shifted previous multipliers too (the QP's active set)."""
+    rescue: Literal["none", "ipopt", "fatrop"]
+    """Solver that re-solves a step from the same initial guess when the SQP's answer is not
+    accepted (the smooth model is nonconvex: qrqp can cycle on an indefinite QP). The total time
+    of both still counts against ``max_solve_time_s``."""
 
 
 class NmpcSettings(_Frozen):
     horizon: int = Field(ge=1)
     """Default prediction horizon N (steps); the preview must be as long."""
+    model: ModelName
+    """Prediction model: ``polynomial`` (the paper's Eq. 2 fit, ``vehicle.control_model``) or
+    ``smooth`` (cubic B-splines of the plant's maps, ``hevmpc.vehicle.smooth_model``)."""
     solver: SolverName
     """Default solver: ``ipopt`` (the reference), ``fatrop`` or ``sqp``."""
     max_solve_time_s: float = Field(gt=0)
@@ -95,7 +115,12 @@ class NmpcSettings(_Frozen):
     """Narrowest interval of u (where the demand exceeds engine plus motor, the limits meet)."""
     jit: bool
     """Compile the NLP's functions to C at build time (needs a C compiler; slower build)."""
+    seed_split_points: int = Field(ge=0)
+    """Candidate splits on which the stage entering the horizon (every stage on a cold start)
+    is evaluated by the model before the solve; the best is its initial guess (0: no seed, the
+    shifted plan repeats its last split). A nonconvex model needs it to start in the right basin."""
     soc_bounds: SocBoundSettings
+    smooth_model: SmoothModelSettings
     ipopt: IpoptSettings
     fatrop: FatropSettings
     sqp: SqpSettings

@@ -13,6 +13,13 @@ Solvers: ``ipopt`` (the reference: interior point, sparse), ``fatrop`` (interior
 stage structure, Riccati recursion) and ``sqp`` (CasADi's sqpmethod, exact Hessian, a QP per
 iteration; with the shifted plan and its multipliers as warm start it needs 1-2 iterations).
 
+Seed (``seed_split_points`` > 0): before each solve the stage that has just entered the horizon
+(on a cold start, every stage, the SOC rolled forward) is evaluated by the model on that many
+splits across its bounds, and the cheapest (fuel + lambda dSOC, plus the soft SOC penalty; no
+candidate beyond the power limit or below a hard SOC floor) becomes its initial guess. The
+shifted plan would repeat the previous last split there, and on the smooth model, which is
+nonconvex in u like the maps, a Newton-type solver started in the wrong basin may stall.
+
 A solve is accepted only if the solver reports success, the answer is finite, within its bounds
 (to ``acceptance_tolerance``) and arrived within ``max_solve_time_s``; ``NmpcSolution.status``
 says why not otherwise. ``solve`` never raises on a failed solve.
@@ -21,7 +28,8 @@ says why not otherwise. ``solve`` never raises on a failed solve.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, replace
 from time import perf_counter
 from typing import Any
 
@@ -32,6 +40,8 @@ from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS, FloatArray, NmpcProbl
 from hevmpc.policies.nmpc_settings import SOLVER_NAMES, NmpcSettings, SolverName
 
 ACCEPTED = "ok"
+TIME_CAP = "time-cap"
+_PLUGINS: dict[str, str] = {"ipopt": "ipopt", "fatrop": "fatrop", "sqp": "sqpmethod"}
 STRIDE = 2
 """Decision variables per stage: SOC(k), u(k)."""
 ROWS = 2
@@ -59,6 +69,8 @@ class NmpcSolution:
     """The solver's decision vector, for the next warm start."""
     lam_x: FloatArray
     lam_g: FloatArray
+    rescued_from: str = ""
+    """When the rescue solver gave this answer: why the main solver's was not used."""
 
     @property
     def accepted(self) -> bool:
@@ -82,7 +94,22 @@ class NmpcSolver:
         self.rollout = self.stage.mapaccum("nmpc_rollout", n, [0], [0])
         """(SOC0, u(1xN), parameters(P x N)) -> (SOC(1..N), fuel g, battery power W), 1 x N each."""
         nlp = self._transcribe()
-        self._nlpsol = ca.nlpsol("nmpc_" + self.solver_name, self._plugin(), nlp, self._options())
+        self._nlpsol = ca.nlpsol("nmpc_" + self.solver_name, _PLUGINS[self.solver_name], nlp, self._options())
+        rescue = settings.sqp.rescue if self.solver_name == "sqp" else "none"
+        self.rescue_name: SolverName | None = None if rescue == "none" else rescue
+        """Solver that re-solves from the same guess when the SQP's answer is not accepted."""
+        self._rescue = (
+            None
+            if self.rescue_name is None
+            else ca.nlpsol(
+                "nmpc_rescue_" + self.rescue_name,
+                _PLUGINS[self.rescue_name],
+                nlp,
+                self._options(self.rescue_name),
+            )
+        )
+        self.rescues: Counter[str] = Counter()
+        """Solves the rescue solver answered, by the main solver's failure status."""
         self._lbx, self._ubx, self._lbg, self._ubg = self._bound_templates()
         self._lbg_dm, self._ubg_dm = ca.DM(self._lbg), ca.DM(self._ubg)
         self._zero_lam_x = np.zeros_like(self._lbx)
@@ -92,6 +119,8 @@ class NmpcSolver:
         )
         self.record_iterations = False
         """Read the iteration count of every solve (costs a stats() call; off in the loop)."""
+        self._seed_grid = np.linspace(0.0, 1.0, settings.seed_split_points)
+        self._seed = self._seed_function() if settings.seed_split_points > 0 else None
         self._warm_up()
 
     # -- transcription ---------------------------------------------------------------------------
@@ -122,6 +151,53 @@ class NmpcSolver:
         w.append(soc[n])
         return {"x": ca.vertcat(*w), "p": ca.vec(params), "f": cost, "g": ca.vertcat(*g)}
 
+    def _seed_function(self) -> ca.Function:
+        """(SOC, u lower, u upper, stage parameters) -> (cost g, SOC next, battery power W) of each
+        candidate split lo + (hi - lo) s, s on the seed grid."""
+        p = self.problem
+        soc = ca.SX.sym("soc")
+        lo, hi = ca.SX.sym("lo"), ca.SX.sym("hi")
+        params = ca.SX.sym("p", len(STAGE_PARAMETERS))
+        soc_floor = p.soc_lower + p.soc_bounds.lower_backoff
+        cost, nxt, pw = [], [], []
+        for s in self._seed_grid:
+            soc_next, fuel_g, power = self.stage(soc, lo + (hi - lo) * float(s), params)
+            c = fuel_g + p.equivalence_factor(soc) * (soc_next - soc)
+            if p.soft:
+                shortfall = ca.fmax(soc_floor - soc_next, 0)
+                c += p.soc_bounds.penalty_g * shortfall * shortfall
+            cost.append(c)
+            nxt.append(soc_next)
+            pw.append(power)
+        return ca.Function(
+            "nmpc_seed",
+            [soc, lo, hi, params],
+            [ca.horzcat(*cost), ca.horzcat(*nxt), ca.horzcat(*pw)],
+            ["soc", "lo", "hi", "p"],
+            ["cost_g", "soc_next", "pb_w"],
+        )
+
+    def _seed_stage(self, w: FloatArray, k: int, stage: StageData) -> None:
+        """Set stage k's split in ``w`` to the seed's best candidate from SOC w[k], and SOC(k+1)
+        to where it leads."""
+        assert self._seed is not None
+        s = STRIDE
+        p = self.problem
+        lo, hi = float(stage.u_lower[k]), float(stage.u_upper[k])
+        cost, soc_next, power = self._seed(w[s * k], lo, hi, stage.parameters[:, k])
+        cost = cost.full().ravel()
+        soc_next = soc_next.full().ravel()
+        if stage.driving[k]:
+            bad = power.full().ravel() > p.power_limit_w
+            if not p.soft:
+                bad |= soc_next < p.soc_lower + p.soc_bounds.lower_backoff
+            best = int(np.argmin(np.where(bad | ~np.isfinite(cost), np.inf, cost)))
+        else:
+            best = 0  # u has no effect: pinned to its lower bound 0
+        w[s * k + 1] = lo + (hi - lo) * self._seed_grid[best]
+        if np.isfinite(soc_next[best]):
+            w[s * (k + 1)] = soc_next[best]
+
     def _bound_templates(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         p = self.problem
         n = self._n
@@ -137,16 +213,14 @@ class NmpcSolver:
         ubg = np.tile([0.0, 1.0], n)
         return lbx, ubx, lbg, ubg
 
-    def _plugin(self) -> str:
-        return {"ipopt": "ipopt", "fatrop": "fatrop", "sqp": "sqpmethod"}[self.solver_name]
-
-    def _options(self) -> dict[str, Any]:
+    def _options(self, name: SolverName | None = None) -> dict[str, Any]:
+        name = name or self.solver_name
         s = self.settings
         # a failed solve raises: on success the (costly) stats need not be read
         opts: dict[str, Any] = {"print_time": False, "error_on_fail": True, "show_eval_warnings": False}
         if s.jit:
             opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
-        if self.solver_name == "ipopt":
+        if name == "ipopt":
             o = s.ipopt
             opts["ipopt"] = {
                 "print_level": 0,
@@ -158,7 +232,7 @@ class NmpcSolver:
                 "linear_solver": o.linear_solver,
                 "max_wall_time": s.max_solve_time_s,
             }
-        elif self.solver_name == "fatrop":
+        elif name == "fatrop":
             o2 = s.fatrop
             n = self._n
             opts |= {
@@ -188,7 +262,12 @@ class NmpcSolver:
                 }
                 qp_opts |= {"hpipm": {"iter_max": o3.max_iterations, "warm_start": 1}}
             else:
-                qp_opts |= {"print_iter": False, "print_header": False, "print_info": False}
+                qp_opts |= {
+                    "print_iter": False,
+                    "print_header": False,
+                    "print_info": False,
+                    "max_iter": o3.qp_max_iterations,
+                }
             opts |= {
                 "qpsol": o3.qpsol,
                 "qpsol_options": qp_opts,
@@ -208,7 +287,15 @@ class NmpcSolver:
         params = np.zeros((len(STAGE_PARAMETERS), self._n))
         no = np.zeros(self._n, dtype=bool)
         stage = StageData(params, np.zeros(self._n), np.ones(self._n), no, True)
-        self.solve(0.5 * (p.soc_lower + p.soc_upper), stage)
+        soc = 0.5 * (p.soc_lower + p.soc_upper)
+        self.solve(soc, stage)
+        if self._rescue is not None:
+            lbx, ubx = self._lbx.copy(), self._ubx.copy()
+            lbx[0] = ubx[0] = soc
+            lbx[1::STRIDE], ubx[1::STRIDE] = 0.0, 1.0
+            w0 = np.clip(self.initial_guess(soc, stage), lbx, ubx)
+            zx, zg = self._zero_lam_x, self._zero_lam_g
+            self._attempt(self._rescue, False, w0, zx, zg, stage, lbx, ubx, perf_counter())
 
     # -- solving ---------------------------------------------------------------------------------
 
@@ -220,7 +307,10 @@ class NmpcSolver:
         return w
 
     def warm_start(self, solution: NmpcSolution) -> Guess:
-        """The next step's initial guess from this step's solution."""
+        """The next step's initial guess from this step's solution (after a rescue without its
+        multipliers: an interior point's do not suit the SQP's active set)."""
+        if solution.rescued_from:
+            return self.shift(solution.primal, self._zero_lam_x, self._zero_lam_g)
         return self.shift(solution.primal, solution.lam_x, solution.lam_g)
 
     def shift(self, primal: FloatArray, lam_x: FloatArray, lam_g: FloatArray) -> Guess:
@@ -242,9 +332,43 @@ class NmpcSolver:
         if guess is None:
             w0 = self.initial_guess(soc0, stage)
             lam_x0, lam_g0 = self._zero_lam_x, self._zero_lam_g
+            seeded: range | tuple[int, ...] = range(self._n)
         else:
             w0, lam_x0, lam_g0 = guess
+            seeded = (self._n - 1,)
         w0 = np.clip(w0, lbx, ubx)
+        if self._seed is not None and stage.finite:
+            w0[0] = soc0
+            for k in seeded:
+                self._seed_stage(w0, k, stage)
+            w0 = np.clip(w0, lbx, ubx)
+        t0 = perf_counter()
+        solution = self._attempt(
+            self._nlpsol, self._warm_multipliers, w0, lam_x0, lam_g0, stage, lbx, ubx, t0
+        )
+        late = solution.solve_time_s > self.settings.max_solve_time_s
+        if solution.accepted or self._rescue is None or late or solution.status == TIME_CAP:
+            return solution
+        rescued = self._attempt(self._rescue, False, w0, lam_x0, lam_g0, stage, lbx, ubx, t0)
+        if not rescued.accepted:
+            return solution
+        self.rescues[solution.status] += 1
+        return replace(rescued, rescued_from=solution.status)
+
+    def _attempt(
+        self,
+        nlpsol: ca.Function,
+        send_multipliers: bool,
+        w0: FloatArray,
+        lam_x0: FloatArray,
+        lam_g0: FloatArray,
+        stage: StageData,
+        lbx: FloatArray,
+        ubx: FloatArray,
+        t0: float,
+    ) -> NmpcSolution:
+        """One solver call from ``w0``; its answer checked, the time counted from ``t0``."""
+        s = STRIDE
         args: dict[str, Any] = {
             "x0": w0,
             "p": stage.parameters.ravel(order="F"),
@@ -253,19 +377,18 @@ class NmpcSolver:
             "lbg": self._lbg_dm,
             "ubg": self._ubg_dm,
         }
-        if self._warm_multipliers:
+        if send_multipliers:
             args["lam_x0"] = lam_x0
             args["lam_g0"] = lam_g0
-        t0 = perf_counter()
         try:
-            out = self._nlpsol.call(args)
+            out = nlpsol.call(args)
         except RuntimeError:
             elapsed = perf_counter() - t0
-            stats = self._nlpsol.stats()
+            stats = nlpsol.stats()
             status = str(stats.get("return_status", "failed"))
             return self._failed(w0, status, int(stats.get("iter_count", -1)), elapsed)
         elapsed = perf_counter() - t0
-        iterations = int(self._nlpsol.stats().get("iter_count", -1)) if self.record_iterations else -1
+        iterations = int(nlpsol.stats().get("iter_count", -1)) if self.record_iterations else -1
         primal = out["x"].full().ravel()
         status = self._check(primal, lbx, ubx, out["g"].full().ravel(), elapsed)
         u = primal[1::s]
@@ -315,5 +438,5 @@ class NmpcSolver:
         if not (inside.all() and rows_inside.all()):
             return "out-of-bounds"
         if elapsed_s > self.settings.max_solve_time_s:
-            return "time-cap"
+            return TIME_CAP
         return ACCEPTED
