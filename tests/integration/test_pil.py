@@ -1,5 +1,7 @@
 """PIL: each controller as C on the emulated Cortex-A9, in the loop, against the host build and the
-Python policy; the instruction count is exact; the command's output and its bad inputs."""
+Python policy (the NMPC on both of its models); the instruction count is exact (a loop of known
+length, and the same as QEMU's -singlestep count on the controllers); the command's output and
+its bad inputs."""
 
 from __future__ import annotations
 
@@ -18,8 +20,11 @@ from hevmpc.pil.cli import pil_command
 from hevmpc.pil.controllers import controller
 from hevmpc.pil.process import ControllerProcess
 from hevmpc.pil.protocol import Layout
-from hevmpc.pil.run import truncate
+from hevmpc.pil.run import select_steps, truncate
 from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.nmpc import NmpcPolicy
+from hevmpc.policies.nmpc_settings import default_nmpc_settings
 from hevmpc.sim.simulator import preview_windows
 from hevmpc.vehicle.plant import Plant
 
@@ -80,6 +85,13 @@ def test_every_controller_runs_on_the_target_and_matches_host_and_python(report)
     assert sources["rule"] == {0, 1}
     assert {0, 1, 2} <= sources["dnn"]
     assert 0 in sources["nmpc"]
+    # the NMPC is the default settings' (the model included), without the rescue on both ends
+    nmpc = result.strategies["nmpc"]
+    assert nmpc.describe["model"] == default_nmpc_settings().model
+    python = nmpc.policy.shadows["python"].policy
+    assert python.solver.rescue_name is None and python.problem.model_name == nmpc.describe["model"]
+    fallbacks = [r.reply.fallback for r in nmpc.policy.records]
+    assert sum(fallbacks) == sum(python.fallback_reasons.values())
 
 
 @needs_arm
@@ -88,7 +100,7 @@ def test_pil_json_and_instruction_counts(report) -> None:
     data = json.loads((out / "pil.json").read_text())
     assert data["target"] == "cortex-a9" and data["cycle"] == "udds" and data["emulated"]
     assert data["matches_host"] is True
-    assert "emulated" in data["timing"] and "-singlestep" in data["instructions"]
+    assert "emulated" in data["timing"] and "nochain,in_asm,exec" in data["instructions"]
     means = {}
     for name in ("rule", "dnn", "nmpc"):
         s = data["strategies"][name]
@@ -134,9 +146,14 @@ def observations_at(vehicle, cycle_name: str, soc: float, horizon: int, every: i
 
 
 @needs_gcc
-@pytest.mark.parametrize("name", ["rule", "dnn", "nmpc"])
-def test_ports_equal_the_python_policies_up_to_the_soc_bounds(name, vehicle, policy_dir, tmp_path) -> None:
-    ctrl = controller(name, vehicle, policy_dir)
+@pytest.mark.parametrize(
+    ("name", "nmpc_model"), [("rule", None), ("dnn", None), ("nmpc", "smooth"), ("nmpc", "polynomial")]
+)
+def test_ports_equal_the_python_policies_up_to_the_soc_bounds(
+    name, nmpc_model, vehicle, policy_dir, tmp_path
+) -> None:
+    settings = default_nmpc_settings().model_copy(update={"model": nmpc_model}) if nmpc_model else None
+    ctrl = controller(name, vehicle, policy_dir, settings)
     chain = toolchain.toolchain("host")
     built = toolchain.build(chain, ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources)
     python = ctrl.python_policy
@@ -164,7 +181,44 @@ def test_ports_equal_the_python_policies_up_to_the_soc_bounds(name, vehicle, pol
     assert decided > 500
     assert worst <= ctrl.tolerance, worst
     if name == "dnn":  # the safety layer's projection and the OOD guard both acted
-        assert python.projections > 0 and python.fallbacks > 0
+        assert isinstance(python, NeuralPolicy) and python.projections > 0 and python.fallbacks > 0
+    if name == "nmpc":
+        assert isinstance(python, NmpcPolicy) and python.problem.model_name == nmpc_model
+
+
+@needs_arm
+@needs_gcc
+@pytest.mark.parametrize("name", ["dnn", "nmpc"])
+def test_block_counts_equal_singlestep_counts(name, vehicle, policy_dir, report, tmp_path) -> None:
+    """The translation-block count (the default) equals QEMU's -singlestep count, instruction by
+    instruction, on steps of the closed loop: the network with libm's tanh, the NMPC's solver."""
+    result, _ = report
+    records = result.strategies[name].policy.records
+    ctrl = controller(name, vehicle, policy_dir)
+    chain = toolchain.toolchain("cortex-a9")
+    built = toolchain.build(
+        chain, ctrl.files, tmp_path / "build", ctrl.harness_sources, ctrl.controller_sources
+    )
+    counter = counting.build_counter(tmp_path)
+    steps = select_steps(len(records), 12 if name == "dnn" else 2)
+    args = (
+        chain,
+        built.binary,
+        ctrl.layout,
+        counter,
+        steps,
+        [r.observation for r in records],
+        [r.state_before for r in records],
+        [r.reply.u for r in records],
+    )
+    blocks = counting.count_instructions(*args, cwd=tmp_path, log_dir=tmp_path, timeout_s=300, label="tb")
+    single = counting.count_instructions(
+        *args, cwd=tmp_path, log_dir=tmp_path, timeout_s=300, label="ss", singlestep=True
+    )
+    assert blocks.replay_identical and single.replay_identical
+    assert np.array_equal(blocks.total, single.total) and np.array_equal(blocks.own, single.own)
+    assert blocks.total.min() > 0
+    assert "0 stopped, 0 errors" in (tmp_path / "tb.counter.log").read_text()
 
 
 LOOP_CONTROLLER = r"""

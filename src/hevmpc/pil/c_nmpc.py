@@ -1,22 +1,31 @@
 """NMPC (``policies/nmpc.py``) as self-contained C: CasADi's generated SQP solver plus the policy.
 
 The NLP and the solver are the Python policy's own: ``NmpcPolicy`` with ``solver="sqp"``, whose
-``NmpcSolver`` transcribes the ``NmpcProblem`` (paper Eq. 4) and hands it to CasADi's
+``NmpcSolver`` transcribes the ``NmpcProblem`` (paper Eq. 4) on the model its settings name
+(``model = "polynomial"``, the paper's Eq. 2 fit, or ``"smooth"``, B-splines of the plant's maps,
+which CasADi generates as de Boor evaluations on the maps' knots) and hands it to CasADi's
 ``sqpmethod`` with the ``qrqp`` QP solver (forced here if the settings name ``hpipm``, which does
-not generate self-contained C). CasADi's ``CodeGenerator`` writes that very solver and the
-model rollout (for the shifted-plan check) into ``pil_nmpc_casadi.c``: plain C, no allocation,
-libm only. Two lines are patched into it so that the C end knows what CasADi's ``stats()``
-would say in Python: whether the convergence test passed (``success``; the generated code
-returns 0 either way) and the iteration count.
+not generate self-contained C). CasADi's ``CodeGenerator`` writes that very solver, the model
+rollout (for the shifted-plan check) and the seed's candidate evaluation into
+``pil_nmpc_casadi.c``: plain C, no allocation, libm only. Two lines are patched into it so that
+the C end knows what CasADi's ``stats()`` would say in Python: whether the convergence test
+passed (``success``; the generated code returns 0 either way) and the iteration count.
 
 Around the solver, ``pil_strategy_nmpc.c`` ports ``NmpcPolicy.step``: the stage data from the
 preview, the warm start (the previous solution and, if the settings say so, its multipliers,
-shifted by one stage), the acceptance checks, and the fallbacks (the rest of the previous plan
-while the model says it stays feasible, else the rule).
+shifted by one stage), the seed of the stage entering the horizon (every stage on a cold start:
+the cheapest of ``seed_split_points`` candidate splits by the model), the acceptance checks, and
+the fallbacks (the rest of the previous plan while the model says it stays feasible, else the
+rule).
 
-One difference by design: the Python policy also rejects a solve slower than
-``max_solve_time_s``; the C one does not, so that its decisions do not depend on the speed of the
-machine (the emulator's above all). Its times are measured and reported instead.
+Two differences by design, the same in the Python reference (``python_nmpc``):
+
+- no rescue solver: the settings' ``sqp.rescue`` (fatrop or IPOPT re-solving a failed SQP step)
+  is a C++ library, not generated code; the reference runs with ``sqp.rescue = "none"``, so a
+  failed SQP step falls back on both ends;
+- no wall-time cap in C: the Python policy also rejects a solve slower than
+  ``max_solve_time_s``; the C one does not, so that its decisions do not depend on the speed of
+  the machine (the emulator's above all). Its times are measured and reported instead.
 """
 
 from __future__ import annotations
@@ -54,13 +63,16 @@ _ITERATION = "iter_count++;"
 
 
 def pil_settings(settings: NmpcSettings | None = None) -> NmpcSettings:
-    """The NMPC settings with a solver that generates self-contained C: sqpmethod + qrqp."""
+    """The NMPC settings with a solver that generates self-contained C: sqpmethod + qrqp, and
+    no rescue solver (fatrop and IPOPT are C++ libraries, not generated code)."""
     s = settings or default_nmpc_settings()
-    return s.model_copy(update={"jit": False, "sqp": s.sqp.model_copy(update={"qpsol": "qrqp"})})
+    sqp = s.sqp.model_copy(update={"qpsol": "qrqp", "rescue": "none"})
+    return s.model_copy(update={"jit": False, "sqp": sqp})
 
 
 def python_nmpc(vehicle: Vehicle, settings: NmpcSettings | None = None) -> NmpcPolicy:
-    """The Python NMPC policy the C code is generated from and checked against."""
+    """The Python NMPC policy the C code is generated from and checked against: ``settings``
+    (default: ``default_nmpc.toml``) with ``pil_settings`` applied."""
     return NmpcPolicy(vehicle, settings=pil_settings(settings), solver="sqp")
 
 
@@ -83,6 +95,8 @@ def _generated_casadi(solver: NmpcSolver) -> dict[str, str]:
         generator = ca.CodeGenerator(f"{CASADI_BASENAME}.c", {"with_header": True})
         generator.add(solver._nlpsol)
         generator.add(solver.rollout)
+        if solver._seed is not None:
+            generator.add(solver._seed)
         generator.generate(tmp + "/")
         source = (Path(tmp) / f"{CASADI_BASENAME}.c").read_text()
         header = (Path(tmp) / f"{CASADI_BASENAME}.h").read_text()
@@ -111,17 +125,22 @@ def nmpc_data_text(policy: NmpcPolicy) -> str:
     problem = policy.problem
     settings = policy.settings
     nlpsol, rollout = solver._nlpsol, solver.rollout
+    functions = [nlpsol, rollout] + ([solver._seed] if solver._seed is not None else [])
     n = problem.horizon
     nx = int(nlpsol.sparsity_in("x0").numel())
     ng = int(nlpsol.sparsity_in("lbg").numel())
     stride = (nx - 1) // n
     rows = ng // n
     sizes = {
-        "SZ_ARG": max(nlpsol.sz_arg(), rollout.sz_arg()),
-        "SZ_RES": max(nlpsol.sz_res(), rollout.sz_res()),
-        "SZ_IW": max(1, nlpsol.sz_iw(), rollout.sz_iw()),
-        "SZ_W": max(1, nlpsol.sz_w(), rollout.sz_w()),
+        "SZ_ARG": max(f.sz_arg() for f in functions),
+        "SZ_RES": max(f.sz_res() for f in functions),
+        "SZ_IW": max(1, *(f.sz_iw() for f in functions)),
+        "SZ_W": max(1, *(f.sz_w() for f in functions)),
     }
+    grid = solver._seed_grid
+    seed = ""
+    if solver._seed is not None:
+        seed = f"#define PIL_NMPC_SEED {solver._seed.name()}\n" + _c_reals("pil_nmpc_seed_grid", grid)
     size_lines = "\n".join(f"#define PIL_NMPC_{k} {v}" for k, v in sizes.items())
     return f"""/* pil_nmpc_data.h: the NMPC's dimensions, bounds and tolerances (the Python policy's).
  * Generated by hevmpc.pil; do not edit. Decision vector: stage by stage SOC(k), u(k), ...;
@@ -148,7 +167,12 @@ def nmpc_data_text(policy: NmpcPolicy) -> str:
 #define PIL_NMPC_SOC_LOWER {c_double(problem.soc_lower)}
 #define PIL_NMPC_SOC_UPPER {c_double(problem.soc_upper)}
 #define PIL_NMPC_POWER_LIMIT_W {c_double(problem.power_limit_w)}
+#define PIL_NMPC_SOFT {int(problem.soft)}
+#define PIL_NMPC_SOC_FLOOR {c_double(problem.soc_lower + problem.soc_bounds.lower_backoff)}
 
+/* seed of the stage entering the horizon (NmpcSolver._seed_stage), on {len(grid)} splits */
+#define PIL_NMPC_SEED_POINTS {len(grid)}
+{seed}
 {_c_reals("pil_nmpc_lbx", solver._lbx)}
 {_c_reals("pil_nmpc_ubx", solver._ubx)}
 {_c_reals("pil_nmpc_lbg", solver._lbg)}
@@ -254,6 +278,40 @@ static void shift_guess(const double *primal, const double *lam_x, const double 
     shift_vector(lam_g, NG, R, guess_lam_g);
 }
 
+#if PIL_NMPC_SEED_POINTS > 0
+/* NmpcSolver._seed_stage: stage k's split in w becomes the cheapest of the candidate splits from
+ * SOC w[S k] (none beyond the power limit nor, with hard bounds, below the SOC floor; the first
+ * of equal ones, as numpy.argmin), SOC(k+1) where it leads */
+static void seed_stage(double *w, int k, const stage_data *s)
+{
+    double cost[PIL_NMPC_SEED_POINTS], soc_next[PIL_NMPC_SEED_POINTS], power[PIL_NMPC_SEED_POINTS];
+    double soc = w[S * k], lo = s->u_lower[k], hi = s->u_upper[k], best_cost = 0.0;
+    int i, best = 0;
+    work_arg[0] = &soc;
+    work_arg[1] = &lo;
+    work_arg[2] = &hi;
+    work_arg[3] = s->p + k * P;
+    work_res[0] = cost;
+    work_res[1] = soc_next;
+    work_res[2] = power;
+    PIL_NMPC_SEED(work_arg, work_res, work_iw, work_w, 0);
+    if (s->driving[k]) { /* else u has no effect: pinned to its lower bound 0 */
+        for (i = 0; i < PIL_NMPC_SEED_POINTS; ++i) {
+            int bad = power[i] > PIL_NMPC_POWER_LIMIT_W;
+            double c;
+            if (!PIL_NMPC_SOFT && soc_next[i] < PIL_NMPC_SOC_FLOOR) bad = 1;
+            c = bad || !isfinite(cost[i]) ? INFINITY : cost[i];
+            if (i == 0 || c < best_cost) {
+                best = i;
+                best_cost = c;
+            }
+        }
+    }
+    w[S * k + 1] = lo + (hi - lo) * pil_nmpc_seed_grid[best];
+    if (isfinite(soc_next[best])) w[S * (k + 1)] = soc_next[best];
+}
+#endif
+
 /* NmpcSolver.solve with the acceptance checks of NmpcSolver._check; 1 if accepted. */
 static int solve(double soc0, const stage_data *s, double *u, int *reason)
 {
@@ -274,6 +332,16 @@ static int solve(double soc0, const stage_data *s, double *u, int *reason)
         for (k = 0; k < N; ++k) x0[1 + S * k] = 0.5 * (s->u_lower[k] + s->u_upper[k]);
     }
     for (i = 0; i < NX; ++i) x0[i] = np_clip(x0[i], lbx[i], ubx[i]);
+#if PIL_NMPC_SEED_POINTS > 0
+    /* the seed: the stage entering the horizon, every stage on a cold start */
+    x0[0] = soc0;
+    if (has_guess) {
+        seed_stage(x0, N - 1, s);
+    } else {
+        for (k = 0; k < N; ++k) seed_stage(x0, k, s);
+    }
+    for (i = 0; i < NX; ++i) x0[i] = np_clip(x0[i], lbx[i], ubx[i]);
+#endif
     work_arg[0] = x0;
     work_arg[1] = s->p;
     work_arg[2] = lbx;
@@ -454,6 +522,8 @@ def nmpc_files(policy: NmpcPolicy) -> dict[str, str]:
     solver = policy.solver
     if solver.solver_name != "sqp" or policy.settings.sqp.qpsol != "qrqp":
         raise ValueError("the C NMPC is generated from the sqp solver with qrqp (use python_nmpc)")
+    if solver.rescue_name is not None:
+        raise ValueError(f"the C NMPC has no {solver.rescue_name} rescue (use python_nmpc: no rescue)")
     return {
         **rule_files(policy.vehicle),
         **_generated_casadi(solver),

@@ -3,7 +3,8 @@
 ``controller(name, vehicle, policy_dir)`` gathers what a PIL run of one strategy needs: the C
 files (harness, protocol header, the strategy's port and its generated constants or code), which
 of them are the controller's own translation units, the message layout, the horizon the
-closed loop runs with, the Python reference policy and the tolerance of the comparison.
+closed loop runs with, the Python reference policy and the tolerance of the comparison. The NMPC
+is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``, its model included).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from hevmpc.pil import c_dnn, c_nmpc, c_rule
 from hevmpc.pil.c_harness import CONTROLLER_HEADER, CONTROLLER_HEADER_TEXT, MAIN_SOURCE, MAIN_TEXT
 from hevmpc.pil.protocol import Layout, header_text
 from hevmpc.policies.base import Policy
+from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.sim.simulator import DEFAULT_HORIZON
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -57,7 +59,9 @@ def _assemble(
     return Controller(name, files, (MAIN_SOURCE,), sources, layout, python_policy, tolerance, info)
 
 
-def controller(name: str, vehicle: Vehicle, policy_dir: Path | None = None) -> Controller:
+def controller(
+    name: str, vehicle: Vehicle, policy_dir: Path | None = None, nmpc_settings: NmpcSettings | None = None
+) -> Controller:
     if name == "rule":
         layout = Layout(DEFAULT_HORIZON, 0)
         return _assemble(
@@ -88,7 +92,9 @@ def controller(name: str, vehicle: Vehicle, policy_dir: Path | None = None) -> C
             },
         )
     if name == "nmpc":
-        nmpc = c_nmpc.python_nmpc(vehicle)
+        settings = nmpc_settings or default_nmpc_settings()
+        nmpc = c_nmpc.python_nmpc(vehicle, settings)
+        rescue = settings.sqp.rescue if settings.solver == "sqp" else "none"
         return _assemble(
             name,
             c_nmpc.nmpc_files(nmpc),
@@ -96,10 +102,20 @@ def controller(name: str, vehicle: Vehicle, policy_dir: Path | None = None) -> C
             nmpc,
             NMPC_TOLERANCE,
             {
-                "python_policy": "hevmpc.policies.nmpc.NmpcPolicy, solver sqp (qrqp)",
+                "python_policy": "hevmpc.policies.nmpc.NmpcPolicy, solver sqp (qrqp), rescue none",
                 "solver": "CasADi sqpmethod with qrqp, C by CasADi's CodeGenerator",
+                "model": nmpc.problem.model_name,
                 "horizon": nmpc.horizon,
+                "seed_split_points": nmpc.settings.seed_split_points,
+                "sqp_max_iterations": nmpc.settings.sqp.max_iterations,
                 "lambda_origin": nmpc.lambda_origin,
+                "rescue": (
+                    "none in the settings"
+                    if rescue == "none"
+                    else f"not in C: the settings' {rescue} rescue of failed SQP steps is a C++ library, "
+                    "not generated code; the Python reference runs without it (sqp.rescue = none), so "
+                    "such steps fall back on both ends"
+                ),
                 "time_cap": "none in C (the Python policy's max_solve_time_s is not ported)",
             },
         )

@@ -1,10 +1,16 @@
 """Exact instruction counts per step on the emulated Cortex-A9, from QEMU's execution log.
 
 Method (checked on QEMU 7.2, Debian's qemu-user, which ships no TCG plugins): ``-d exec`` logs
-one line per executed translation block, but only when block chaining is off (``-d nochain``:
-with chaining, a loop of 1,000 iterations logs 3 lines); with ``-singlestep`` every block is one
-guest instruction, so the log has exactly one line per executed instruction (a two-instruction
-loop of n iterations logs 2n + 1 lines in that function). The line carries the guest PC.
+one line per executed translation block (TB), but only when block chaining is off (``-d
+nochain``: with chaining, a loop of 1,000 iterations logs 3 lines); ``-d in_asm`` logs each TB's
+guest code when it is translated, one line per instruction, and the TB's first execution follows
+at once. A TB always runs whole: it ends at the first branch (calls and returns included), so
+nothing jumps into or out of its middle; the one exception, a TB stopped before it starts,
+QEMU logs ("Stopped execution of TB chain"), and it is taken back. So the instructions executed
+are the sum, over the logged executions, of their TB's instruction count: exact, as the
+``-singlestep`` log (one TB per instruction, one line per executed instruction) counts them, at
+a seventh of its time. ``count_instructions(..., singlestep=True)`` counts that
+way, for the check (the tests compare both on a controller, and on a loop of known length).
 
 A *count run* replays chosen steps of the closed loop on a fresh target process run that way:
 each step is sent with the controller's state before it (``STEP_WITH_STATE``), so the step
@@ -15,8 +21,10 @@ per step, the instructions between the return from ``pil_mark_begin`` and the en
 including the library functions it calls (libm's ``tanh`` and ``sqrt``, ``memcpy``), and, apart,
 those inside the controller's own section (its translation units, generated code included).
 Addresses come from ``readelf`` (sections) and ``nm`` (the markers) on the same static binary.
+A log the counter cannot account for line by line fails the count (``instructions_error``).
 
-Logging costs about 1 us of host time per guest instruction, so only a few steps are counted.
+Logging costs about 0.1 us of host time per guest instruction (0.7 us with ``-singlestep``), so
+only a few steps are counted.
 """
 
 from __future__ import annotations
@@ -42,12 +50,15 @@ from hevmpc.pil.toolchain import (
     symbols,
 )
 
-QEMU_COUNT_OPTIONS = ("-singlestep", "-d", "nochain,exec")
+QEMU_COUNT_OPTIONS = ("-d", "nochain,in_asm,exec")
+SINGLESTEP = "-singlestep"
 METHOD = (
-    "qemu-arm -singlestep -d nochain,exec: one log line per executed guest instruction (checked: "
-    "a 2-instruction loop of n iterations gives 2n + 1 lines); per step, the instructions between "
-    "the return from pil_mark_begin and the call of pil_mark_end, outside the harness's section "
-    "(the controller's code and the library functions it calls); steps replayed with the "
+    "qemu-arm -d nochain,in_asm,exec: one log line per executed translation block, each block's "
+    "instruction count from its disassembly logged at translation (equal to the -singlestep "
+    "count, one log line per executed instruction: checked on a 2-instruction loop of n "
+    "iterations and on the controllers); per step, the instructions between the return from "
+    "pil_mark_begin and the call of pil_mark_end, outside the harness's section (the "
+    "controller's code and the library functions it calls); steps replayed with the "
     "controller's recorded state, decisions checked bit-identical to the timed run"
 )
 
@@ -139,12 +150,15 @@ def count_instructions(
     timeout_s: float,
     env: dict[str, str] | None = None,
     label: str = "count run",
+    singlestep: bool = False,
 ) -> Counts:
-    """Replay ``steps`` (observation and state before each) under instruction logging."""
+    """Replay ``steps`` (observation and state before each) under instruction logging
+    (``singlestep``: one translation block per instruction, the slow reference way)."""
     ranges = address_ranges(chain, binary)
     out_path = cwd / f"{binary.name}.counts"
     read_fd, write_fd = os.pipe()
-    with open(out_path, "wb") as counts_out, open(log_dir / f"{label}.counter.log", "wb") as counter_err:
+    counter_log = log_dir / f"{label}.counter.log"
+    with open(out_path, "wb") as counts_out, open(counter_log, "wb") as counter_err:
         counter_proc = subprocess.Popen(
             [str(counter), *ranges.arguments()],
             stdin=read_fd,
@@ -156,7 +170,8 @@ def count_instructions(
     os.close(read_fd)
     replayed: list[float] = []
     try:
-        command = [*chain.runner, *QEMU_COUNT_OPTIONS, "-D", f"/proc/self/fd/{write_fd}", str(binary)]
+        options = (SINGLESTEP, *QEMU_COUNT_OPTIONS) if singlestep else QEMU_COUNT_OPTIONS
+        command = [*chain.runner, *options, "-D", f"/proc/self/fd/{write_fd}", str(binary)]
         try:
             process = ControllerProcess(
                 command,
@@ -186,6 +201,11 @@ def count_instructions(
             counter_proc.wait(timeout=EXIT_WAIT_S)
     rows = [line.split() for line in out_path.read_text().splitlines() if line.strip()]
     out_path.unlink()
+    if counter_proc.returncode != 0:
+        tail = counter_log.read_text(errors="replace")[-2000:]
+        raise ControllerFault(
+            "protocol", f"{label}: the instruction counter failed (exit {counter_proc.returncode})", tail
+        )
     if len(rows) != len(steps):
         raise ControllerFault(
             "protocol", f"{label}: {len(rows)} counted steps in the log, {len(steps)} replayed"

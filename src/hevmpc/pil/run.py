@@ -3,7 +3,7 @@
 Per strategy:
 
 1. Generate the C (``controllers.controller``) and build it for the target and, for the
-   comparison, for the host (``toolchain.build``), in a temporary folder.
+   comparison, for the host (``toolchain.build``, both at once), in a temporary folder.
 2. Run the closed loop (``hevmpc.sim.simulate``) with a ``PilPolicy``: the target process decides
    and drives the plant; the host build and the Python policy see the same observations.
 3. On an emulated target, replay a few of the steps under instruction logging (``counting``).
@@ -24,6 +24,7 @@ import os
 import tempfile
 from collections import Counter
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from hevmpc.pil.policy import PilPolicy, PolicyShadow, ProcessShadow, Shadow
 from hevmpc.pil.process import ControllerFault, ControllerProcess
 from hevmpc.pil.protocol import REASONS, SOURCES, FloatArray
 from hevmpc.pil.toolchain import Toolchain, build, toolchain
+from hevmpc.policies.nmpc_settings import NmpcSettings
 from hevmpc.progress import progress_iter
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.vehicle import Vehicle
@@ -318,8 +320,10 @@ def run_pil(
     timeout_s: float = DEFAULT_TIMEOUT_S,
     output_dir: Path | None = None,
     progress: bool = False,
+    nmpc_settings: NmpcSettings | None = None,
 ) -> PilReport:
     """PIL runs of ``strategies`` on ``cycle``; sources and logs into ``output_dir`` if given.
+    The NMPC is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``).
 
     ``HEVMPC_PIL_FAULT`` in the environment reaches the target process only (test hook)."""
     names = parse_strategies(list(strategies))
@@ -330,7 +334,8 @@ def run_pil(
     chain = toolchain(target)
     host = chain if target == "host" else toolchain("host")
     vehicle = vehicle or Vehicle.default()
-    controllers = [controller(name, vehicle, policy_dir) for name in names]  # bad input fails here
+    # bad input fails here
+    controllers = [controller(name, vehicle, policy_dir, nmpc_settings) for name in names]
     report = PilReport(
         target=target,
         cycle=cycle.name,
@@ -367,11 +372,16 @@ def _run_strategy(
     for name, text in ctrl.files.items():
         (source_dir / name).write_text(text)
     logs = out / "logs"
-    builds = {}
-    for chain_ in {chain.target: chain, host.target: host}.values():
-        b = build(chain_, ctrl.files, work / chain_.target, ctrl.harness_sources, ctrl.controller_sources)
-        (logs / f"build-{ctrl.name}-{chain_.target}.log").write_text(b.log)
-        builds[chain_.target] = b
+    chains = list({chain.target: chain, host.target: host}.values())
+    # the target's and the host's build at once (the compilers are separate processes)
+    with ThreadPoolExecutor(max_workers=len(chains)) as pool:
+        futures = [
+            pool.submit(build, c, ctrl.files, work / c.target, ctrl.harness_sources, ctrl.controller_sources)
+            for c in chains
+        ]
+        builds = {c.target: f.result() for c, f in zip(chains, futures, strict=True)}
+    for target_name, b in builds.items():
+        (logs / f"build-{ctrl.name}-{target_name}.log").write_text(b.log)
     separate_host = chain.target != host.target
     result = StrategyResult(
         ctrl.name, chain.target, "ok", ctrl.tolerance, ctrl.describe, has_host_shadow=separate_host
