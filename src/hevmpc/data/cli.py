@@ -73,10 +73,11 @@ def _drives(source: DriveSource, progress: bool):
     if source.route is None or source.n_drives is None or source.seed is None:
         raise InputError("collect: [drives] needs `cycles`, or `route`, `n_drives` and `seed`")
     from hevmpc.cycles.route import generate_drives, load_route
+    from hevmpc.cycles.route.drives import DEFAULT_UNTRAINED_FRACTION
 
-    options = {} if source.untrained_fraction is None else {"untrained_fraction": source.untrained_fraction}
+    fraction = DEFAULT_UNTRAINED_FRACTION if source.untrained_fraction is None else source.untrained_fraction
     drive_set = generate_drives(
-        load_route(source.route), source.n_drives, source.seed, progress=progress, **options
+        load_route(source.route), source.n_drives, source.seed, untrained_fraction=fraction, progress=progress
     )
     return drive_set.trained
 

@@ -48,6 +48,8 @@ class CollectConfig(_Section):
 
 
 class TrainConfig(_Section):
+    features: Literal["paper", "all"]
+    """The network's inputs: the paper's (SOC, previewed accelerations) or all the dataset has."""
     quick: bool
     """Small structure search and few epochs."""
     seed: int

@@ -73,9 +73,12 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train
+    overrides = ctx.out_dir / "train_overrides.toml"
+    overrides.write_text(f'[inputs]\nfeatures = "{c.features}"\n')
     policy = train_policy(
         ctx.inputs["collect"] / DATASET_DIR,
         ctx.out_dir / POLICY_DIR,
+        config=overrides,
         quick=c.quick,
         seed=c.seed,
         progress=progress_enabled(ctx.quiet),
