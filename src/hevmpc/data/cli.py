@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated
 
@@ -10,6 +9,7 @@ import typer
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from hevmpc.errors import InputError
+from hevmpc.settings_io import describe_validation_error, read_settings_text, validate_toml
 
 
 class DriveSource(BaseModel):
@@ -34,18 +34,11 @@ class CollectFile(BaseModel):
 def _from_file(path: Path):
     from hevmpc.data.collect import CollectionConfig
 
+    data = validate_toml(CollectFile, read_settings_text(path, "collection file"), str(path))
     try:
-        data = CollectFile.model_validate(tomllib.loads(path.read_text()))
         config = CollectionConfig.model_validate(data.collect)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise InputError(f"{path}: {where}: {msg}") from None
+        raise InputError(f"{path}: collect.{describe_validation_error(exc)}") from None
     return data.drives, config
 
 

@@ -4,14 +4,13 @@ The values live in ``default_study.toml`` only; here is their shape, checked on 
 
 from __future__ import annotations
 
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from hevmpc.errors import InputError
+from hevmpc.settings_io import read_settings_text, validate_toml
 
 
 class _Section(BaseModel):
@@ -115,19 +114,5 @@ class StudyConfig(_Section):
 def load_study(path: str | Path | None = None) -> StudyConfig:
     if path is None:
         text = resources.files("hevmpc.experiments").joinpath("default_study.toml").read_text()
-        source = "default_study.toml"
-    else:
-        source = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise InputError(f"{source}: cannot read study file ({exc.strerror})") from None
-    try:
-        return StudyConfig.model_validate(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: not valid TOML ({exc})") from None
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise InputError(f"{source}: {where}: {msg}") from None
+        return validate_toml(StudyConfig, text, "default_study.toml")
+    return validate_toml(StudyConfig, read_settings_text(path, "study file"), str(path))

@@ -8,14 +8,13 @@ solver's tolerances and iteration limits. A wrong or unknown key is an error nam
 from __future__ import annotations
 
 import functools
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from hevmpc.errors import InputError
+from hevmpc.settings_io import read_settings_text, validate_toml
 
 SolverName = Literal["ipopt", "fatrop", "sqp"]
 SOLVER_NAMES: tuple[str, ...] = ("ipopt", "fatrop", "sqp")
@@ -127,17 +126,7 @@ class NmpcSettings(_Frozen):
 
 
 def _load(text: str, source: str) -> NmpcSettings:
-    try:
-        return NmpcSettings.model_validate(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: not valid TOML ({exc})") from None
-    except ValidationError as exc:
-        # a misspelt key shows as unknown and as missing: name the unknown one
-        errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
-        first = errors[0]
-        where = ".".join(str(p) for p in first["loc"])
-        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise InputError(f"{source}: {where}: {msg}") from None
+    return validate_toml(NmpcSettings, text, source)
 
 
 @functools.cache
@@ -147,8 +136,4 @@ def default_nmpc_settings() -> NmpcSettings:
 
 
 def load_nmpc_settings(path: str | Path) -> NmpcSettings:
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read NMPC settings ({exc.strerror})") from None
-    return _load(text, str(path))
+    return _load(read_settings_text(path, "NMPC settings"), str(path))

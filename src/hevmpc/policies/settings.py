@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import functools
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict
 
-from hevmpc.errors import InputError
+from hevmpc.settings_io import read_settings_text, validate_toml
 
 
 class _Frozen(BaseModel):
@@ -48,23 +47,11 @@ class StrategySettings(_Frozen):
     ecms: EcmsSettings
 
 
-def _load(text: str, source: str) -> StrategySettings:
-    try:
-        return StrategySettings.model_validate(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: not valid TOML ({exc})") from None
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-        raise InputError(f"{source}: {where}: {msg}") from None
-
-
 @functools.cache
 def default_settings() -> StrategySettings:
     text = resources.files("hevmpc.policies").joinpath("default_strategies.toml").read_text()
-    return _load(text, "default_strategies.toml")
+    return validate_toml(StrategySettings, text, "default_strategies.toml")
 
 
 def load_settings(path: str | Path) -> StrategySettings:
-    return _load(Path(path).read_text(), str(path))
+    return validate_toml(StrategySettings, read_settings_text(path, "strategy settings"), str(path))

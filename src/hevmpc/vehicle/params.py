@@ -9,14 +9,13 @@ that names the key.
 from __future__ import annotations
 
 import itertools
-import tomllib
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
-from hevmpc.errors import InputError
+from hevmpc.settings_io import read_settings_text, validate_toml
 
 DEFAULT_VEHICLE_FILE = "default_vehicle.toml"
 
@@ -179,23 +178,5 @@ def load_vehicle(path: str | Path | None = None) -> VehicleParams:
     """Read and validate a vehicle file; ``None`` gives the default vehicle."""
     if path is None:
         text = resources.files("hevmpc.vehicle").joinpath(DEFAULT_VEHICLE_FILE).read_text()
-        source = DEFAULT_VEHICLE_FILE
-    else:
-        source = str(path)
-        try:
-            text = Path(path).read_text(encoding="utf-8-sig")
-        except OSError as exc:
-            raise InputError(f"{source}: cannot read vehicle file ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: not valid TOML ({exc})") from None
-    try:
-        return VehicleParams.model_validate(data)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        message = first["msg"]
-        if first["type"] == "extra_forbidden":
-            message = "unknown key"
-        raise InputError(f"{source}: {where}: {message}") from None
+        return validate_toml(VehicleParams, text, DEFAULT_VEHICLE_FILE)
+    return validate_toml(VehicleParams, read_settings_text(path, "vehicle file"), str(path))
