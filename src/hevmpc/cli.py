@@ -162,15 +162,15 @@ def run_study(
 ) -> None:
     """The paper's study end to end: drives, DP and lambda, NMPC data, training, evaluation, report."""
     from hevmpc.experiments.config import load_study
-    from hevmpc.experiments.pipeline import run_stages
+    from hevmpc.experiments.pipeline import publish_report, run_stages
     from hevmpc.experiments.stages import study_stages
 
     study = load_study(config)
     if quick:
         study = study.quick_version()
     outcomes = run_stages(study_stages(study), study, out, quiet=quiet, log=typer.echo)
-    report = out / "stages" / "report" / outcomes[-1].summary["index"]
-    typer.echo(f"report: {report}")
+    index = publish_report(out, out / "stages" / "report" / outcomes[-1].summary["index"])
+    typer.echo(f"report: {index}")
 
 
 def format_summary(s: dict) -> str:

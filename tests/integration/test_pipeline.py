@@ -26,13 +26,13 @@ def test_every_stage_ran_and_the_report_is_there(quick_run):
     out, stdout = quick_run
     stages = sorted(p.name for p in (out / "stages").iterdir())
     assert stages == ["collect", "dp", "drives", "evaluate", "pil", "report", "train"]
-    index = out / "stages" / "report" / "report" / "index.html"
+    index = out / "report" / "index.html"
     assert f"report: {index}" in stdout
     page = index.read_text()
     for title in ("Table I", "Table II", "Table III", "Headline", "Beside the paper", "PIL cortex-a9"):
         assert title in page
     assert "<img src='data:image/png;base64," in page  # self-contained
-    report = out / "stages" / "report" / "report"
+    report = out / "report"
     for figure in (
         "drives.png",
         "costtogo.png",

@@ -140,3 +140,15 @@ def run_stages(
         if not quiet:
             log(f"[{i}/{len(stages)}] {stage.name}: done in {seconds:.1f} s")
     return outcomes
+
+
+def publish_report(out: Path, stage_index: Path) -> Path:
+    """Copy the report stage's folder to ``OUT/report`` (replaced whole); its index.html."""
+    target = out / "report"
+    tmp = Path(tempfile.mkdtemp(prefix=".report.tmp-", dir=out))
+    shutil.copytree(stage_index.parent, tmp / "report")
+    if target.exists():
+        shutil.rmtree(target)
+    (tmp / "report").rename(target)
+    tmp.rmdir()
+    return target / stage_index.name
