@@ -16,8 +16,7 @@ the trainings that were there.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ from hevmpc.learn.config import TrainConfig, load_train_config
 from hevmpc.learn.dataset import Dataset, Split, split_by_drive
 from hevmpc.learn.features import paper_features, parse_features
 from hevmpc.learn.network import POLICY_JSON, Network, minmax_normalisation
+from hevmpc.progress import progress_bar
 
 FloatArray = NDArray[np.float64]
 
@@ -94,33 +94,6 @@ def train_network(
         return _train_network(select_inputs(dataset, config), config, on_epoch)
 
 
-@contextmanager
-def _progress_bar(total: int, enabled: bool) -> Iterator[Callable[[int], None] | None]:
-    """A rich bar (epochs done of the budget, rate, time left) when enabled; otherwise nothing."""
-    if not enabled:
-        yield None
-        return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        ProgressColumn,
-        TextColumn,
-        TimeRemainingColumn,
-    )
-    from rich.text import Text
-
-    class RateColumn(ProgressColumn):
-        def render(self, task) -> Text:  # type: ignore[no-untyped-def]
-            speed = task.finished_speed or task.speed
-            return Text(f"{speed:.1f} epochs/s" if speed else "-- epochs/s")
-
-    columns = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), RateColumn(), TimeRemainingColumn())
-    with Progress(*columns, transient=True) as progress:
-        task = progress.add_task("train", total=total)
-        yield lambda n: progress.advance(task, n)
-
-
 def train_policy(
     data: str | Path,
     out: str | Path,
@@ -150,7 +123,9 @@ def train_policy(
             raise InputError(f"--seed {seed}: must be non-negative")
         settings = settings.with_seed(seed)
     dataset = load_dataset(data)
-    with _progress_bar(training_budget(settings), progress) as advance:
+    with progress_bar(
+        training_budget(settings), label="training", unit="epochs", enabled=progress
+    ) as advance:
         result = train_network(dataset, settings, on_epoch=advance)
     with atomic_output_dir(out, force=force) as tmp:
         write_policy(tmp, dataset, settings, result)

@@ -13,9 +13,7 @@ import json
 import logging
 import os
 import tempfile
-from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from multiprocessing import get_all_start_methods, get_context
 from multiprocessing.context import BaseContext
@@ -38,6 +36,7 @@ from hevmpc.cycles.route.variation import (
     draw_settings,
 )
 from hevmpc.errors import InputError
+from hevmpc.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +277,9 @@ def _pool_context() -> BaseContext:
 def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
     if workers == 1:
         out = []
-        with _progress_bar(len(jobs), progress) as advance:
+        with progress_bar(
+            len(jobs), label="route drives", unit="drives", per_minute=True, enabled=progress
+        ) as advance:
             for job in jobs:
                 out.append(_simulate(job))
                 advance()
@@ -292,7 +293,9 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
             pool.submit(_simulate, todo.pop()) for _ in range(min(workers, len(todo)))
         }
         try:
-            with _progress_bar(len(jobs), progress) as advance:
+            with progress_bar(
+                len(jobs), label="route drives", unit="drives", per_minute=True, enabled=progress
+            ) as advance:
                 while running:
                     finished, running = wait(running, return_when=FIRST_COMPLETED)
                     for fut in finished:
@@ -304,33 +307,6 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     return results
-
-
-@contextmanager
-def _progress_bar(total: int, enabled: bool) -> Iterator[Callable[[], None]]:
-    """A rich bar with rate and remaining time when enabled; otherwise nothing."""
-    if not enabled:
-        yield lambda: None
-        return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        ProgressColumn,
-        TextColumn,
-        TimeRemainingColumn,
-    )
-    from rich.text import Text
-
-    class RateColumn(ProgressColumn):
-        def render(self, task) -> Text:  # type: ignore[no-untyped-def]
-            speed = task.finished_speed or task.speed
-            return Text(f"{speed * 60:.1f} drives/min" if speed else "-- drives/min")
-
-    columns = (TextColumn("route drives"), BarColumn(), MofNCompleteColumn(), RateColumn())
-    with Progress(*columns, TextColumn("eta"), TimeRemainingColumn()) as bar:
-        task = bar.add_task("drives", total=total)
-        yield lambda: bar.advance(task)
 
 
 def _csv_digits(x: np.ndarray) -> np.ndarray:
