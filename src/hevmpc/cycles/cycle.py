@@ -29,6 +29,19 @@ MAX_SPEED_MPS = 70.0
 """Above this a file is taken to be in the wrong unit (a km/h trace read as m/s)."""
 MAX_ACCEL_MPS2 = 5.0
 """Beyond this in either direction a trace is not a road vehicle's."""
+MAX_GRADE_PCT = 40.0
+"""Beyond this in either direction a grade is not a road's but a unit or data error: the steepest
+public street, Baldwin Street in Dunedin, rises 34.8 % (Guinness World Records, 2020)."""
+MAX_TIME_GAP_S = 120.0
+"""Longest time between two rows. Linear interpolation fills a gap with invented driving; the
+longest straight piece of a standard cycle's piecewise-linear definition (the NEDC's 69 s cruise at
+50 km/h) fits with margin, a longer hole is a logger dropout or a time column in the wrong unit."""
+MAX_DURATION_S = 24 * 3600.0
+"""Longest trace: a day of driving. The built-in cycles and route drives last up to ~1,800 s; the
+bound keeps a mistyped time from becoming millions of samples (memory) before anything runs."""
+MIN_SAMPLE_TIME_S = 0.01
+"""Shortest sample time of the uniform grid: the plant is quasi-static (maps, no transients), so
+finer steps resolve nothing it models, and a day at this step stays under ten million samples."""
 DEFAULT_SAMPLE_TIME_S = 1.0
 
 
@@ -100,8 +113,10 @@ class Cycle:
         g = np.zeros_like(v) if grade_pct is None else np.asarray(grade_pct, dtype=float)
         rows = np.arange(len(t)) + 2  # file rows: header is row 1
         _check_trace(name, t, v, g, rows, "speed_mps")
-        if sample_time_s <= 0:
-            raise InputError(f"{name}: sample time must be positive")
+        if not (math.isfinite(sample_time_s) and sample_time_s >= MIN_SAMPLE_TIME_S):
+            raise InputError(
+                f"{name}: sample time must be at least {MIN_SAMPLE_TIME_S:g} s, got {sample_time_s}"
+            )
         t_rel = t - t[0]
         n = math.floor(t_rel[-1] / sample_time_s + 1e-9) + 1
         grid = np.arange(n) * sample_time_s
@@ -218,10 +233,28 @@ def _check_trace(
             f"{label}: row {rows[bad[0]]}, column {speed_col!r}: speed {v[bad[0]]:.4g} m/s above "
             f"{MAX_SPEED_MPS:g} m/s (wrong unit?)"
         )
+    bad = np.flatnonzero(np.abs(g) > MAX_GRADE_PCT)
+    if bad.size:
+        raise InputError(
+            f"{label}: row {rows[bad[0]]}, column 'grade_pct': grade {g[bad[0]]:.4g} % beyond "
+            f"+-{MAX_GRADE_PCT:g} %"
+        )
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         raise InputError(f"{label}: row {rows[bad[0] + 1]}, column 'time_s': time not strictly increasing")
+    bad = np.flatnonzero(dt > MAX_TIME_GAP_S)
+    if bad.size:
+        raise InputError(
+            f"{label}: row {rows[bad[0] + 1]}, column 'time_s': {dt[bad[0]]:.6g} s after the previous "
+            f"row, more than {MAX_TIME_GAP_S:g} s"
+        )
+    bad = np.flatnonzero(t - t[0] > MAX_DURATION_S)
+    if bad.size:
+        raise InputError(
+            f"{label}: row {rows[bad[0]]}, column 'time_s': {t[bad[0]] - t[0]:.6g} s after the first "
+            f"row, longer than {MAX_DURATION_S:g} s"
+        )
     accel = np.diff(v) / dt
     bad = np.flatnonzero(np.abs(accel) > MAX_ACCEL_MPS2)
     if bad.size:
