@@ -108,7 +108,7 @@ def vehicle_fit(
 @app.command()
 def simulate(
     cycle: Annotated[str, typer.Option("--cycle", help="Built-in cycle name or cycle CSV file.")],
-    strategy: Annotated[str, typer.Option("--strategy", help="rule, ecms, nmpc, dnn or dp.")],
+    strategy: Annotated[str, typer.Option("--strategy", help="rule, ecms, aecms, nmpc, dnn or dp.")],
     out: OutOption,
     policy: Annotated[Path | None, typer.Option("--policy", help="Trained policy folder (dnn).")] = None,
     lambda_file: Annotated[
@@ -117,6 +117,13 @@ def simulate(
     soc0: Annotated[float | None, typer.Option("--soc0", help="Initial SOC (default SOC_ref).")] = None,
     vehicle: VehicleOption = None,
     horizon: Annotated[int, typer.Option("--horizon", help="Preview / prediction horizon N.")] = 10,
+    dp_reference: Annotated[
+        bool,
+        typer.Option(
+            "--dp-reference",
+            help="Add dp_eq_fuel_kg and vs_dp_eq_pct: the DP held to this run's own final SOC.",
+        ),
+    ] = False,
     force: ForceOption = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
 ) -> None:
@@ -144,10 +151,14 @@ def simulate(
             options["soc0"] = soc0
     pol = make_policy(strategy, veh, **options)
     trajectory = run(drive, pol, soc0=soc0, horizon=horizon)
+    if dp_reference:
+        from hevmpc.dp.reference import dp_reference as reference_of
+
+        ref = reference_of(veh, drive, trajectory.soc_initial, trajectory.soc_final)
+        trajectory.extra_summary = ref.keys(trajectory.fuel_kg) if ref else {"dp_eq_fuel_kg": None}
     with atomic_output_dir(out, force=force) as tmp:
         trajectory.save(tmp)
     if not quiet:
-        trajectory.summary()
         typer.echo(format_summary(trajectory.summary()) + f" -> {out}")
 
 
@@ -173,12 +184,24 @@ def run_study(
     typer.echo(f"report: {index}")
 
 
+def _nec(s: dict) -> str:
+    nec = s.get("nec_pct")
+    text = "-" if nec is None else f"{nec:+.2f} %"
+    return text + ("" if s.get("charge_sustaining") else " (not charge-sustaining)")
+
+
 def format_summary(s: dict) -> str:
     """One line for a simulation summary."""
     return (
         f"{s['strategy']} on {s['cycle']}: {s['fuel_kg']:.4f} kg fuel "
         f"({s['fuel_l_per_100km']:.2f} L/100 km), SOC {s['soc_initial']:.3f} -> {s['soc_final']:.3f}, "
-        f"SOC-corrected {s['fuel_kg_soc_corrected']:.4f} kg, cost {s['cost_usd']:.3f} US$, "
+        f"SOC-corrected {s['fuel_kg_soc_corrected']:.4f} kg, NEC {_nec(s)}, "
+        + (
+            f"vs DP at equal final SOC {s['vs_dp_eq_pct']:+.2f} %, "
+            if s.get("vs_dp_eq_pct") is not None
+            else ""
+        )
+        + f"cost {s['cost_usd']:.3f} US$, "
         f"decision median {s['compute_us']['median']:.1f} us, "
         f"violations {s['constraint_violations']}, fallbacks {s['fallbacks']}"
     )

@@ -12,7 +12,14 @@ def dp_command(
     cycle: Annotated[str, typer.Option("--cycle", help="Built-in cycle name or cycle CSV file.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (written whole or not at all).")],
     soc0: Annotated[
-        float | None, typer.Option("--soc0", help="Initial SOC, also the final target (default SOC_ref).")
+        float | None,
+        typer.Option(
+            "--soc0", help="Initial SOC, also the final target unless --soc-final (default SOC_ref)."
+        ),
+    ] = None,
+    soc_final: Annotated[
+        float | None,
+        typer.Option("--soc-final", help="Hold the final SOC at this value (hard), independently of --soc0."),
     ] = None,
     vehicle: Annotated[
         Path | None,
@@ -35,11 +42,18 @@ def dp_command(
     from hevmpc.cycles.registry import resolve_cycle
     from hevmpc.dp.settings import default_dp_settings, with_overrides
     from hevmpc.dp.study import run_dp
+    from hevmpc.errors import InputError
     from hevmpc.outputs import atomic_output_dir, check_output_dir
     from hevmpc.vehicle.params import load_vehicle
     from hevmpc.vehicle.vehicle import Vehicle
 
     check_output_dir(out, force=force)
+    if soc_final is not None:
+        if final_soc not in (None, "hard"):
+            raise InputError(
+                f"--soc-final holds the final SOC hard: it cannot go with --final-soc {final_soc}"
+            )
+        final_soc = "hard"
     settings = with_overrides(
         default_dp_settings(),
         model=model,
@@ -49,7 +63,7 @@ def dp_command(
     )
     veh = Vehicle(load_vehicle(vehicle)) if vehicle else Vehicle.default()
     drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
-    run = run_dp(veh, drive, soc0=soc0, settings=settings)
+    run = run_dp(veh, drive, soc0=soc0, soc_target=soc_final, settings=settings)
     with atomic_output_dir(out, force=force) as tmp:
         run.save(tmp)
     if not quiet:

@@ -54,6 +54,9 @@ from hevmpc.vehicle.vehicle import Vehicle
 
 SOC_BOUND_TOLERANCE = 1e-10
 """Slack on the SOC bounds for rounding (the plant allows 1e-9: the DP stays inside it)."""
+TOP_TARGET_MARGIN = 1e-7
+"""A final target at soc_upper is held this far below it: the plant caps SOC at the bound, and
+the boundary line needs a point inside [soc_lower, soc_upper] (worth ~1e-5 g of fuel)."""
 BOUNDARY_GAP = 1e-12
 """Below this SOC distance the boundary point and the first grid point above it coincide."""
 _BOUNDARY_ITERATIONS = 8
@@ -108,7 +111,7 @@ class _Interpolant:
         i = np.minimum(p.astype(np.intp), top - 1)
         out = self.padded[i] + (p - i) * self.slopes[i]
         if self.boundary_pos <= self.first_pos:  # also when equal: rounding just below b
-            near = pos < self.first_pos
+            near = pos <= self.first_pos  # equal too: at the top grid point the cell is NaN
             if near.any():
                 near &= pos >= self.boundary_pos - SOC_BOUND_TOLERANCE * self.inv_step
                 out[near] = self.boundary_cost + (pos[near] - self.boundary_pos) * self.near_slope
@@ -451,17 +454,23 @@ class DpProblem:
         b = self.battery
         soc0 = self.vehicle.params.battery.soc_reference if soc0 is None else float(soc0)
         target = soc0 if soc_target is None else float(soc_target)
-        for label, value in (("--soc0", soc0), ("final SOC target", target)):
+        for label, value in (("initial SOC", soc0), ("final SOC target", target)):
             if not b.soc_lower <= value <= b.soc_upper:
                 raise InputError(f"{label} {value}: outside the SOC bounds [{b.soc_lower}, {b.soc_upper}]")
+        target = min(target, b.soc_upper - TOP_TARGET_MARGIN)
         t0 = time.perf_counter()
         cost_to_go, boundary, boundary_cost, policy = self.backward(target)
         start = float(self.interpolant(cost_to_go[0], boundary[0], boundary_cost[0])(np.array([soc0]))[0])
         if not np.isfinite(start) or soc0 < boundary[0] - SOC_BOUND_TOLERANCE:
+            lowest = (
+                f"the lowest feasible initial SOC is {boundary[0]:.4f}"
+                if np.isfinite(boundary[0])
+                else "no initial SOC can reach it"
+            )
             raise DpInfeasibleError(
                 f"cycle {self.cycle.name!r}: no admissible split sequence from SOC {soc0} meets the SOC "
                 f"bounds and the final condition ({self.settings.final_soc_method}, target {target}); "
-                f"the lowest feasible initial SOC is {boundary[0]:.4f}"
+                f"{lowest}"
             )
         soc, u, fuel, power, infeasible = self.forward(soc0, cost_to_go, boundary, boundary_cost)
         solve_time = time.perf_counter() - t0

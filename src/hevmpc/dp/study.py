@@ -101,12 +101,18 @@ def equivalence_from_result(
 
 
 def run_dp(
-    vehicle: Vehicle, cycle: Cycle, *, soc0: float | None = None, settings: DpSettings | None = None
+    vehicle: Vehicle,
+    cycle: Cycle,
+    *,
+    soc0: float | None = None,
+    soc_target: float | None = None,
+    settings: DpSettings | None = None,
 ) -> DpRun:
-    """Solve the DP of ``cycle``, replay it through the simulator and fit lambda."""
+    """Solve the DP of ``cycle`` (final SOC at ``soc_target``, default ``soc0``), replay it
+    through the simulator and fit lambda."""
     settings = settings or default_dp_settings()
     problem = DpProblem(vehicle, cycle, settings)
-    result = problem.solve(soc0)
+    result = problem.solve(soc0, soc_target=soc_target)
     policy = DpPolicy(vehicle, problem=problem, result=result)
     trajectory = simulate(cycle, policy, soc0=result.soc0, vehicle=vehicle)
     profile, fits = equivalence_from_result(result, cycle, settings)

@@ -13,6 +13,11 @@ Two figures make strategies that end at different SOC comparable (SPEC ``summary
   battery ends fuller).
 - ``cost_usd``: the paper's cost as PARAMS.md reads its Table II: fuel price x fuel + electricity
   price x E x (1 - SOC_final), the grid cost of refilling the pack; E is this vehicle's pack energy.
+
+Whether a run sustains charge is judged as SAE J1711 does (SPEC "Fair comparison"): ``nec_pct`` =
+100 x (battery energy change, C x integral of Vc over [SOC_initial, SOC_final]) / (fuel_kg x LHV),
+and ``charge_sustaining`` = ``|nec_pct| <= 1``. The fair fuel comparison itself is against the DP
+held to the run's own final SOC (``hevmpc.dp.reference``), not the SOC correction.
 """
 
 from __future__ import annotations
@@ -57,15 +62,39 @@ TRACE_COLUMNS = (
 FLAG_COLUMNS = ("fallback", "override", "violation")
 J_PER_KWH = 3.6e6
 _PERCENTILE = 99
+_VOC_QUADRATURE_POINTS = 65
+"""Trapezoid points for the integral of Vc over SOC (Vc is piecewise linear on a few breakpoints)."""
+J1711_NEC_TOLERANCE_PCT = 1.0
+"""SAE J1711 (2010), charge-sustaining test: net energy change within 1 % of the fuel energy."""
+
+
+def battery_energy_change_j(vehicle: Vehicle, soc_initial: float, soc_final: float) -> float:
+    """Chemical energy stored between two SOCs, C x integral of Vc dSOC (positive when charged)."""
+    b = vehicle.battery
+    grid = np.linspace(soc_initial, soc_final, _VOC_QUADRATURE_POINTS)
+    return float(np.trapezoid(b.voc(grid), grid)) * b.capacity_as
 
 
 def soc_correction_fuel_kg(vehicle: Vehicle, soc_initial: float, soc_final: float) -> float:
     """Fuel that restores the battery's chemical energy from ``soc_final`` to ``soc_initial``."""
-    b = vehicle.battery
-    grid = np.linspace(soc_final, soc_initial, 65)
-    energy_j = float(np.trapezoid(b.voc(grid), grid)) * b.capacity_as
+    energy_j = battery_energy_change_j(vehicle, soc_final, soc_initial)
     e = vehicle.params.economics
     return energy_j / (vehicle.params.engine.lower_heating_value_jpkg * e.soc_correction_efficiency)
+
+
+def net_energy_change_pct(vehicle: Vehicle, soc_initial: float, soc_final: float, fuel_kg: float) -> float:
+    """SAE J1711 net energy change: 100 x battery energy change / fuel energy (inf without fuel,
+    unless the battery is unchanged too)."""
+    change_j = battery_energy_change_j(vehicle, soc_initial, soc_final)
+    fuel_j = fuel_kg * vehicle.params.engine.lower_heating_value_jpkg
+    if fuel_j > 0:
+        return 100.0 * change_j / fuel_j
+    return 0.0 if change_j == 0 else float(np.copysign(np.inf, change_j))
+
+
+def is_charge_sustaining(nec_pct: float) -> bool:
+    """SAE J1711's tolerance on the net energy change."""
+    return abs(nec_pct) <= J1711_NEC_TOLERANCE_PCT
 
 
 def compute_stats_us(compute_us: NDArray[np.float64]) -> dict[str, float]:
@@ -89,6 +118,8 @@ class Trajectory:
     sample_time_s: float
     distance_km: float
     policy_settings: dict[str, object] = field(default_factory=dict)
+    extra_summary: dict[str, Any] = field(default_factory=dict)
+    """Keys added to ``summary()`` by the caller (the DP reference's ``dp_eq_fuel_kg``, ...)."""
 
     @property
     def steps(self) -> int:
@@ -115,11 +146,12 @@ class Trajectory:
         soc_all = np.concatenate([self.columns["soc"], [self.soc_final]])
         fuel_l = fuel / p.engine.fuel_density_kgpl
         corrected = fuel + soc_correction_fuel_kg(self.vehicle, self.soc_initial, self.soc_final)
+        nec = net_energy_change_pct(self.vehicle, self.soc_initial, self.soc_final, fuel)
         e = p.economics
         cost = e.fuel_price_usd_per_kg * fuel + e.electricity_price_usd_per_kwh * p.battery.energy_kwh * (
             1.0 - self.soc_final
         )
-        return {
+        summary = {
             "strategy": self.strategy,
             "cycle": self.cycle,
             "steps": self.steps,
@@ -133,6 +165,8 @@ class Trajectory:
             "soc_max": float(np.max(soc_all)),
             "fuel_kg_soc_corrected": corrected,
             "soc_correction": "fuel to restore C*int(Vc dSOC) at economics.soc_correction_efficiency",
+            "nec_pct": nec if np.isfinite(nec) else None,
+            "charge_sustaining": is_charge_sustaining(nec),
             "cost_usd": cost,
             "cost_method": "fuel_price*fuel_kg + electricity_price*E_kWh*(1 - soc_final)",
             "compute_us": compute_stats_us(self.columns["compute_us"]),
@@ -149,6 +183,8 @@ class Trajectory:
                 "sample_time_s": p.sample_time_s,
             },
         }
+        summary.update(self.extra_summary)
+        return summary
 
     def to_dataframe(self):  # -> pandas.DataFrame
         import pandas as pd
