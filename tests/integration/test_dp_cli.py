@@ -63,9 +63,12 @@ def test_lambda_json_and_cost_to_go(dp_out):
     out, _ = dp_out
     f = EquivalenceFactor.from_json(out / "lambda.json")
     assert f.form == "quadratic_linear" and f.soc_ref == 0.62 and f.lambda0 < 0
+    assert f.source["method"] == "costate" and f.ka == 0.0 and f.kb > 0
     fits = json.loads((out / "lambda_fits.json").read_text())
     assert set(fits["fits"]) == {"quadratic", "quadratic_linear"}
-    assert fits["fits"]["quadratic_linear"]["residual_rms"] == pytest.approx(f.residual_rms)
+    for form in ("quadratic", "quadratic_linear"):  # the averaged-profile fits, each in its own file
+        fit = EquivalenceFactor.from_json(out / f"lambda_{form}.json")
+        assert fits["fits"][form]["residual_rms"] == pytest.approx(fit.residual_rms)
     with np.load(out / "costtogo.npz") as z:
         assert z["cost_to_go_g"].shape == (201, 101)
         assert z["soc_grid"].shape == (101,) and z["time_s"].shape == (201,)

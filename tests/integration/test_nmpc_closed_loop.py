@@ -62,9 +62,10 @@ def test_repeated_runs_are_identical_and_reset_forgets(vehicle, short):
     assert np.array_equal(again["u_request"], a["u_request"])
 
 
-@pytest.mark.parametrize(("model", "u_tol", "fuel_rel"), [("polynomial", 1e-3, 1e-5), ("smooth", 5e-3, 5e-5)])
+@pytest.mark.parametrize(("model", "u_tol", "fuel_rel"), [("polynomial", 2e-3, 3e-5), ("smooth", 5e-3, 5e-5)])
 def test_solvers_agree_at_every_horizon(vehicle, model, u_tol, fuel_rel):
-    """Every solver gets the same NLP: the closed loops agree to the solvers' tolerance (looser on
+    """Every solver gets the same NLP: the closed loops agree to the solvers' tolerance (u to 2e-3:
+    the co-state lambda makes the optimum in u flat where motor and engine cost alike; looser on
     the smooth model, nonconvex in u, where a step's optimum is flatter)."""
     cycle = udds_head(150)
     for horizon in (10, 20, 30):

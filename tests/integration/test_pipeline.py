@@ -29,8 +29,10 @@ def test_every_stage_ran_and_the_report_is_there(quick_run):
     index = out / "report" / "index.html"
     assert f"report: {index}" in stdout
     page = index.read_text()
-    for title in ("Table I", "Table II", "Table III", "Headline", "Beside the paper", "PIL cortex-a9"):
+    for title in ("Table I", "Table II", "Table III", "Headline", "Beside the paper", "PIL cortex-a9", "p99"):
         assert title in page
+    assert "QUICK RUN" in page  # a --quick report says so
+    assert page.index("Headline") < page.index("Table I")  # results before hyper-parameters
     assert "<img src='data:image/png;base64," in page  # self-contained
     report = out / "report"
     for figure in (
@@ -41,6 +43,7 @@ def test_every_stage_ran_and_the_report_is_there(quick_run):
         "fig_drive_untrained.png",
         "fig_engine_points_trained.png",
         "fig_fuel_rate_boxplot.png",
+        "fig_fuel_vs_soc_trained.png",
     ):
         assert (report / figure).exists(), figure
     assert (report / "report.md").exists()
@@ -49,16 +52,15 @@ def test_every_stage_ran_and_the_report_is_there(quick_run):
 def test_results_cover_every_strategy_and_set(quick_run):
     out, _ = quick_run
     results = json.loads((out / "stages" / "evaluate" / "results.json").read_text())
-    assert {r["strategy"] for r in results} == {"rule", "ecms", "nmpc", "dnn", "dp"}
+    assert {r["strategy"] for r in results} == {"rule", "ecms", "aecms", "nmpc", "dnn", "dp"}
     assert {r["set"] for r in results} == {"trained", "untrained", "standard"}
-    by_cycle = {}
+    assert not any(r["variant"] for r in results)  # --quick runs no ablations
     for r in results:
-        by_cycle.setdefault(r["cycle"], {})[r["strategy"]] = r
-    for cycle, runs in by_cycle.items():
-        dp = runs["dp"]["fuel_kg_soc_corrected"]
-        for name in ("nmpc", "dnn", "rule", "ecms"):
-            assert runs[name]["fuel_kg_soc_corrected"] >= dp * (1 - 5e-3), (cycle, name)
-        assert runs["dnn"]["constraint_violations"] == 0, cycle
+        # against the DP held to the run's own final SOC, on the quick run's coarse 101 x 41 grid
+        assert r["vs_dp_eq_pct"] is not None, (r["cycle"], r["strategy"])
+        assert r["vs_dp_eq_pct"] >= -0.2, (r["cycle"], r["strategy"], r["vs_dp_eq_pct"])
+        assert {"nec_pct", "charge_sustaining", "dp_eq_fuel_kg"} <= set(r)
+        assert r["constraint_violations"] == 0, (r["cycle"], r["strategy"])
     pil = json.loads((out / "stages" / "pil" / "pil.json").read_text())
     assert pil["target"] == "cortex-a9" and pil["matches_host"] is True
     assert set(pil["strategies"]) == {"rule", "dnn", "nmpc"}

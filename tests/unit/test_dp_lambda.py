@@ -81,4 +81,24 @@ def test_shipped_default_lambda_is_valid():
         factor = EquivalenceFactor.from_json(path)
     values = factor(SOC_RANGE)
     assert np.all(np.isfinite(values)) and np.all(values < 0)
-    assert "profile" in factor.source and "fits" in factor.source
+    assert factor.source["method"] == "costate" and factor.kb > 0  # restoring: charge dearer below SOC_ref
+    assert len(factor.source["costate_median_by_drive"]) >= 6
+
+
+def test_costate_is_the_marginal_fuel_of_final_charge(vehicle):
+    """Along the optimum, dJ/dSOC is (minus) what one more unit of final SOC costs in fuel: the
+    co-state lambda against a finite difference of the DP at two final targets."""
+    from tests.conftest import urban_cycle
+
+    from hevmpc.dp.lambda_fit import costate_along
+    from hevmpc.dp.reference import reference_settings
+    from hevmpc.dp.solver import DpProblem
+
+    problem = DpProblem(vehicle, urban_cycle(450, 16.0), reference_settings())
+    costate = float(np.nanmedian(costate_along(problem.solve(0.6))))
+    delta = 0.005
+    fuel_up = problem.solve(0.6, soc_target=0.6 + delta).fuel_kg * 1000.0
+    fuel_down = problem.solve(0.6, soc_target=0.6 - delta).fuel_kg * 1000.0
+    marginal = (fuel_up - fuel_down) / (2 * delta)
+    assert costate < 0
+    assert -costate == pytest.approx(marginal, rel=0.05)

@@ -256,7 +256,10 @@ def test_iteration_limit_falls_back_to_the_shifted_plan_then_to_the_rule(vehicle
     assert policy.last_step is not None and policy.last_step.solution is not None
     plan = policy.last_step.solution.u.copy()
     limited = with_changes(
-        policy.settings, ipopt={"max_iterations": 1}, fatrop={"max_iterations": 1}, sqp={"max_iterations": 1}
+        policy.settings,
+        ipopt={"max_iterations": 1},
+        fatrop={"max_iterations": 1},
+        sqp={"max_iterations": 1, "rescue": "none"},  # a warm-started rescue may converge in one
     )
     policy.solver = NmpcSolver(policy.problem, limited)  # inject the fault into the running policy
     sources = []

@@ -12,6 +12,15 @@ Two forms are fitted by least squares over ``lambda_fit_soc_range``:
 - ``quadratic_linear``: lambda0 + kb (SOC - SOC_ref) + ka (SOC - SOC_ref)^2.
 
 The sign convention is the paper's: lambda = dJ/dSOC in g of fuel per unit SOC, negative.
+
+The paper's recipe (one DP on the route's averaged drive, the slope averaged over time and SOC)
+does not give a charge-sustaining NMPC: the averaged drive brakes far less than the real ones, and
+the fit misses its own profile at SOC_ref. ``costate_factor`` is the charge-sustaining source the
+study uses by default: along each trained drive's DP optimum (final SOC held at SOC_ref) the
+co-state dJ_k/dSOC at the optimal SOC is nearly constant (Pontryagin: it is the optimal
+equivalence factor of that drive); lambda0 is its median over the trained drives, and a linear
+restoring slope ``kb`` (``lambda_restoring_slope_g``) makes charge dearer below SOC_ref and cheaper
+above it, which the short horizon needs to hold SOC_ref (docs/dp.md, "Equivalence factor").
 """
 
 from __future__ import annotations
@@ -63,6 +72,45 @@ def lambda_profile(result: DpResult, min_valid_fraction: float | None = None) ->
     enough = (fraction >= threshold) & (count > 0)
     average[enough] = total[enough] / count[enough]
     return LambdaProfile(result.soc_grid, average, fraction)
+
+
+def costate_along(result: DpResult) -> FloatArray:
+    """dJ_k/dSOC at the optimum's SOC of each step (NaN where J is not finite around it)."""
+    j = np.where(np.isfinite(result.cost_to_go_g[:-1]), result.cost_to_go_g[:-1], np.nan)
+    slope = np.gradient(j, result.soc_grid, axis=1)
+    grid = result.soc_grid
+    out = np.full(result.n_steps, np.nan)
+    for k in range(result.n_steps):
+        row = slope[k]
+        finite = np.isfinite(row)
+        if finite.sum() >= 2 and grid[finite][0] <= result.soc[k] <= grid[finite][-1]:
+            out[k] = float(np.interp(result.soc[k], grid[finite], row[finite]))
+    return out
+
+
+def costate_factor(
+    costates_by_drive: dict[str, float], restoring_slope: float, soc_ref: float, source: dict[str, Any]
+) -> EquivalenceFactor:
+    """lambda(SOC) = median co-state + ``restoring_slope`` (SOC - SOC_ref): ``quadratic_linear``
+    with ka = 0; ``residual_rms`` is the co-states' spread about the median."""
+    values = np.array(list(costates_by_drive.values()), dtype=float)
+    if values.size == 0 or not np.isfinite(values).all():
+        raise ValueError("no finite co-state: cannot make a charge-sustaining lambda")
+    lambda0 = float(np.median(values))
+    return EquivalenceFactor(
+        form="quadratic_linear",
+        lambda0=lambda0,
+        ka=0.0,
+        soc_ref=float(soc_ref),
+        kb=float(restoring_slope),
+        residual_rms=float(np.sqrt(np.mean((values - lambda0) ** 2))),
+        source={
+            "method": "costate",
+            "costate_median_by_drive": {k: float(v) for k, v in costates_by_drive.items()},
+            "restoring_slope_g": float(restoring_slope),
+            **source,
+        },
+    )
 
 
 def _design(d: FloatArray, form: LambdaForm) -> FloatArray:

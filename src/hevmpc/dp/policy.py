@@ -76,5 +76,13 @@ class DpPolicy(Policy):
             "name": self.name,
             "cycle": self.problem.cycle.name,
             "soc_target": self.result.soc_target,
-            **s.model_dump(exclude={"lambda_form", "lambda_fit_soc_range", "lambda_min_valid_fraction"}),
+            **s.model_dump(
+                exclude={
+                    "lambda_form",
+                    "lambda_method",
+                    "lambda_restoring_slope_g",
+                    "lambda_fit_soc_range",
+                    "lambda_min_valid_fraction",
+                }
+            ),
         }

@@ -14,6 +14,7 @@ from hevmpc.dp.equivalence import LambdaForm
 from hevmpc.errors import InputError
 
 DpModel = Literal["plant", "control"]
+LambdaMethod = Literal["costate", "average_drive"]
 FinalSocMethod = Literal["penalty", "hard"]
 
 
@@ -32,7 +33,13 @@ class DpSettings(BaseModel):
     penalty_factor: float = Field(2.0, gt=0.0)
     """Final-SOC deficit is charged at this multiple of the fuel that would restore it."""
     lambda_form: LambdaForm = "quadratic_linear"
-    """Form of lambda(SOC) written to ``lambda.json``."""
+    """Form of lambda(SOC) fitted to the averaged profile of one DP (Eqs. 6-7)."""
+    lambda_method: LambdaMethod = "costate"
+    """Where the study's ``lambda.json`` comes from: ``costate`` (median co-state along the trained
+    drives' DP optima plus ``lambda_restoring_slope_g``) or ``average_drive`` (the paper's recipe:
+    the averaged profile of the DP on the averaged drive, fitted in ``lambda_form``)."""
+    lambda_restoring_slope_g: float = Field(1000.0, ge=0.0)
+    """kb of the ``costate`` lambda, g per unit SOC^2: lambda(SOC) = lambda0 + kb (SOC - SOC_ref)."""
     lambda_fit_soc_range: tuple[float, float] = (0.4, 0.8)
     """SOC range over which the time-averaged lambda is fitted."""
     lambda_min_valid_fraction: float = Field(0.5, gt=0.0, le=1.0)

@@ -14,10 +14,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hevmpc import __version__
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.dp.equivalence import EquivalenceFactor
-from hevmpc.dp.lambda_fit import LambdaFit, LambdaProfile, fit_all, lambda_profile, write_fits_json
+from hevmpc.dp.lambda_fit import (
+    LambdaFit,
+    LambdaProfile,
+    costate_along,
+    costate_factor,
+    fit_all,
+    lambda_profile,
+    write_fits_json,
+)
 from hevmpc.dp.policy import DpPolicy
 from hevmpc.dp.settings import DpSettings, default_dp_settings
 from hevmpc.dp.solver import DpProblem, DpResult
@@ -36,11 +46,15 @@ class DpRun:
     profile: LambdaProfile
     fits: dict[str, LambdaFit]
     default_form: str
+    costate: EquivalenceFactor
+    """The charge-sustaining lambda of this cycle (``costate_factor`` of its optimum)."""
+    method: str = "costate"
 
     @property
     def equivalence_factor(self) -> EquivalenceFactor:
-        """The fit in the default form (``lambda_form``), as written to ``lambda.json``."""
-        return self.fits[self.default_form].factor
+        """What ``lambda.json`` holds: the co-state lambda (``lambda_method = "costate"``) or the
+        averaged-profile fit in the default form (``average_drive``)."""
+        return self.costate if self.method == "costate" else self.fits[self.default_form].factor
 
     def summary(self) -> dict[str, Any]:
         s = self.trajectory.summary()
@@ -62,6 +76,8 @@ class DpRun:
         self.trajectory.save(out)
         (out / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
         self.equivalence_factor.to_json(out / "lambda.json")
+        for form, fit in self.fits.items():
+            fit.factor.to_json(out / f"lambda_{form}.json")
         write_fits_json(out / "lambda_fits.json", self.fits, self.profile, self.default_form)
         self.result.save_npz(out / "costtogo.npz")
         if figures:
@@ -116,7 +132,14 @@ def run_dp(
     policy = DpPolicy(vehicle, problem=problem, result=result)
     trajectory = simulate(cycle, policy, soc0=result.soc0, vehicle=vehicle)
     profile, fits = equivalence_from_result(result, cycle, settings)
-    return DpRun(result, trajectory, profile, fits, settings.lambda_form)
+    costate = costate_along(result)
+    costate_lam = costate_factor(
+        {cycle.name: float(np.nanmedian(costate))},
+        settings.lambda_restoring_slope_g,
+        result.soc_target,
+        lambda_source(result, cycle),
+    )
+    return DpRun(result, trajectory, profile, fits, settings.lambda_form, costate_lam, settings.lambda_method)
 
 
 def dp_study(
@@ -140,3 +163,41 @@ def dp_study(
     run = run_dp(vehicle or Vehicle.default(), cycle, soc0=soc0, settings=s)
     run.save(out_dir)
     return run.summary()
+
+
+def costate_lambda(
+    vehicle: Vehicle,
+    cycles: list[Cycle],
+    *,
+    settings: DpSettings | None = None,
+    soc_ref: float | None = None,
+) -> tuple[EquivalenceFactor, dict[str, Any]]:
+    """The charge-sustaining lambda of a set of drives (``costate_factor``): each drive's DP from
+    SOC_ref with the final SOC held there (hard), the median co-state along its optimum.
+    Returns the factor and a per-drive table (fuel, co-state median and 10-90 % range)."""
+    from hevmpc.dp.settings import with_overrides
+
+    s = with_overrides(settings or default_dp_settings(), model="plant", final_soc_method="hard")
+    ref = vehicle.params.battery.soc_reference if soc_ref is None else float(soc_ref)
+    medians: dict[str, float] = {}
+    table: dict[str, Any] = {}
+    for cycle in cycles:
+        result = DpProblem(vehicle, cycle, s).solve(ref)
+        costate = costate_along(result)
+        costate = costate[np.isfinite(costate)]
+        medians[cycle.name] = float(np.median(costate))
+        table[cycle.name] = {
+            "dp_fuel_kg": result.fuel_kg,
+            "costate_median_g": medians[cycle.name],
+            "costate_p10_g": float(np.percentile(costate, 10)),
+            "costate_p90_g": float(np.percentile(costate, 90)),
+        }
+    source = {
+        "drives": len(cycles),
+        "soc_points": s.soc_points,
+        "split_points": s.split_points,
+        "final_soc_method": "hard",
+        "soc0": ref,
+        "hevmpc_version": __version__,
+    }
+    return costate_factor(medians, s.lambda_restoring_slope_g, ref, source), table

@@ -31,7 +31,10 @@ class DpConfig(_Section):
     soc_points: int = Field(ge=11)
     split_points: int = Field(ge=3)
     lambda_form: Literal["quadratic", "quadratic_linear"]
-    """The fit the NMPC uses."""
+    """Form of the averaged-profile fit on the averaged drive (the paper's recipe)."""
+    lambda_method: Literal["costate", "average_drive"]
+    """The NMPC's lambda: ``costate`` (median co-state over the trained drives' DP optima, plus the
+    restoring slope of ``default_dp.toml``) or ``average_drive`` (the fit above)."""
 
 
 class NmpcConfig(_Section):
@@ -55,9 +58,27 @@ class TrainConfig(_Section):
 
 
 class EvaluateConfig(_Section):
-    strategies: list[Literal["rule", "ecms", "nmpc", "dnn", "dp"]]
+    strategies: list[Literal["rule", "ecms", "aecms", "nmpc", "dnn", "dp"]]
     standard_cycles: list[str]
     soc0: float
+    dp_reference: bool
+    """Give every run its DP held to the run's own final SOC (``dp_eq_fuel_kg``, ``vs_dp_eq_pct``),
+    on the ``[dp]`` grid; the report ranks by it."""
+
+
+class AblationConfig(_Section):
+    """Variants of the NMPC and the DNN run on every drive beside the study's own, so the value
+    of preview, of the prediction model, of the lambda and the training seed's spread are
+    measured (the report's ablation table)."""
+
+    nmpc_horizons: list[int]
+    """Horizons N besides ``[nmpc] horizon``."""
+    nmpc_models: list[Literal["polynomial", "smooth"]]
+    """Prediction models besides the NMPC settings' default."""
+    nmpc_paper_lambda: bool
+    """Also the NMPC with the paper's Eq. 7 fit on the averaged drive (``lambda_quadratic.json``)."""
+    dnn_seeds: list[int]
+    """Training seeds besides ``[train] seed``, each on the structure the main training chose."""
 
 
 class PilConfig(_Section):
@@ -72,6 +93,8 @@ class PilConfig(_Section):
 
 
 class QuickConfig(_Section):
+    ablations: bool
+    """Keep the ablation variants (false: none, to stay within the quick budget)."""
     n_drives: int
     dp_soc_points: int
     dp_split_points: int
@@ -89,14 +112,18 @@ class StudyConfig(_Section):
     collect: CollectConfig
     train: TrainConfig
     evaluate: EvaluateConfig
+    ablation: AblationConfig
     pil: PilConfig
     quick: QuickConfig
+    budget: Literal["full", "quick"] = "full"
+    """``quick`` after ``quick_version`` (the report says so)."""
 
     def quick_version(self) -> StudyConfig:
         """The same study on the ``[quick]`` budget."""
         q = self.quick
         return self.model_copy(
             update={
+                "budget": "quick",
                 "drives": self.drives.model_copy(update={"n_drives": q.n_drives}),
                 "dp": self.dp.model_copy(
                     update={"soc_points": q.dp_soc_points, "split_points": q.dp_split_points}
@@ -107,6 +134,9 @@ class StudyConfig(_Section):
                 "train": self.train.model_copy(update={"quick": q.train_quick}),
                 "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),
                 "pil": self.pil.model_copy(update={"steps": q.pil_steps}),
+                "ablation": self.ablation
+                if q.ablations
+                else AblationConfig(nmpc_horizons=[], nmpc_models=[], nmpc_paper_lambda=False, dnn_seeds=[]),
             }
         )
 

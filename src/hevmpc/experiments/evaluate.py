@@ -31,13 +31,29 @@ class EvalJob:
     lambda_file: str | None
     policy_dir: str | None
     trace_dir: str
+    variant: str = ""
+    """Empty for the study's own run of the strategy; else the ablation it belongs to (``N=1``,
+    ``polynomial``, ``paper lambda``, ``seed 12``)."""
+    model: str | None = None
+    """NMPC prediction model (``polynomial`` or ``smooth``); None: the settings' default."""
+    dp_grid: tuple[int, int] | None = None
+    """(SOC points, split points) of the run's equal-final-SOC DP reference; None: no reference."""
+
+    @property
+    def label(self) -> str:
+        return f"{self.strategy} {self.variant}" if self.variant else self.strategy
 
 
 def policy_options(job: EvalJob) -> dict[str, object]:
     if job.strategy == "dp":
         return {"cycle": job.cycle, "soc0": job.soc0}
     if job.strategy == "nmpc":
-        return {"horizon": job.horizon, "lambda_file": job.lambda_file}
+        options: dict[str, object] = {"horizon": job.horizon, "lambda_file": job.lambda_file}
+        if job.model is not None:
+            from hevmpc.policies.nmpc_settings import default_nmpc_settings
+
+            options["settings"] = default_nmpc_settings().model_copy(update={"model": job.model})
+        return options
     if job.strategy == "dnn":
         return {"horizon": job.horizon, "policy_dir": job.policy_dir}
     return {}
@@ -48,8 +64,19 @@ def run_job(job: EvalJob) -> dict[str, Any]:
     policy = make_policy(job.strategy, vehicle, **policy_options(job))
     trajectory = simulate(job.cycle, policy, soc0=job.soc0, horizon=job.horizon)
     summary = trajectory.summary()
+    if job.dp_grid is not None:
+        from hevmpc.dp.reference import add_reference, dp_reference
+        from hevmpc.dp.settings import default_dp_settings, with_overrides
+
+        grid = with_overrides(default_dp_settings(), soc_points=job.dp_grid[0], split_points=job.dp_grid[1])
+        reference = dp_reference(
+            vehicle, job.cycle, trajectory.soc_initial, trajectory.soc_final, settings=grid
+        )
+        summary = add_reference(summary, reference)
     summary["set"] = job.drive_set
-    name = f"{job.cycle.name}__{job.strategy}.parquet"
+    summary["variant"] = job.variant
+    summary["label"] = job.label
+    name = f"{job.cycle.name}__{job.label.replace(' ', '_').replace('=', '')}.parquet"
     trajectory.to_dataframe().to_parquet(Path(job.trace_dir) / name, index=False)
     summary["trace"] = name
     return summary

@@ -40,14 +40,39 @@ def _drives(ctx: StageContext) -> dict[str, Any]:
 
 
 def _dp(ctx: StageContext) -> dict[str, Any]:
+    """The paper's DP on the averaged trained drive (its Fig. 3, the averaged-profile fits in
+    ``lambda_<form>.json``) and the NMPC's ``lambda.json`` by ``lambda_method``."""
     from hevmpc.cycles.cycle import Cycle
-    from hevmpc.dp.study import dp_study
+    from hevmpc.cycles.route import DriveSet
+    from hevmpc.dp.settings import default_dp_settings, with_overrides
+    from hevmpc.dp.study import costate_lambda, dp_study
+    from hevmpc.vehicle.vehicle import Vehicle
 
     cycle = Cycle.from_csv(ctx.inputs["drives"] / AVERAGE_CSV, name="route-average")
     c = ctx.config.dp
-    return dp_study(
-        cycle, ctx.out_dir, soc_points=c.soc_points, split_points=c.split_points, form=c.lambda_form
+    settings = with_overrides(
+        default_dp_settings(),
+        soc_points=c.soc_points,
+        split_points=c.split_points,
+        lambda_form=c.lambda_form,
+        lambda_method="average_drive",
     )
+    summary = dp_study(cycle, ctx.out_dir, settings=settings)
+    if c.lambda_method == "costate":
+        trained = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR).trained
+        factor, table = costate_lambda(Vehicle.default(), trained, settings=settings)
+        factor.to_json(ctx.out_dir / "lambda.json")
+        (ctx.out_dir / "costates.json").write_text(json.dumps(table, indent=2) + "\n")
+        summary["lambda"] = {
+            "form": factor.form,
+            "method": "costate",
+            "lambda0": factor.lambda0,
+            "kb": factor.kb,
+            "ka": factor.ka,
+            "soc_ref": factor.soc_ref,
+            "residual_rms": factor.residual_rms,
+        }
+    return summary
 
 
 def _collect(ctx: StageContext) -> dict[str, Any]:
@@ -70,6 +95,8 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
 
 
 def _train(ctx: StageContext) -> dict[str, Any]:
+    """The network by the structure search (``[train]``), and one more per ``[ablation] dnn_seeds``
+    on the structure the search chose (``policy_seed<S>``), for the spread over seeds."""
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train
@@ -83,10 +110,29 @@ def _train(ctx: StageContext) -> dict[str, Any]:
         seed=c.seed,
         progress=progress_enabled(ctx.quiet),
     )
-    return {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
+    summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
+    chosen = policy["hyperparameters"]["chosen_neurons"]
+    for seed in ctx.config.ablation.dnn_seeds:
+        fixed = ctx.out_dir / f"train_overrides_seed{seed}.toml"
+        fixed.write_text(
+            f'[inputs]\nfeatures = "{c.features}"\n'
+            f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n"
+        )
+        extra = train_policy(
+            ctx.inputs["collect"] / DATASET_DIR,
+            ctx.out_dir / f"{POLICY_DIR}_seed{seed}",
+            config=fixed,
+            quick=c.quick,
+            seed=seed,
+            progress=progress_enabled(ctx.quiet),
+        )
+        summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
+    return summary
 
 
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
+    """Every strategy on every drive and standard cycle, the ablation variants beside them, each
+    run with its equal-final-SOC DP reference."""
     from hevmpc.cycles.route import DriveSet
     from hevmpc.cycles.standard import standard_cycle
     from hevmpc.experiments.evaluate import EvalJob, run_jobs, write_results
@@ -97,22 +143,42 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     cycles += [(standard_cycle(name), "standard") for name in c.standard_cycles]
     traces = ctx.out_dir / "traces"
     traces.mkdir()
-    lambda_file = ctx.inputs["dp"] / "lambda.json" if "dp" in ctx.inputs else None
-    policy_dir = ctx.inputs["train"] / POLICY_DIR if "train" in ctx.inputs else None
-    jobs = [
-        EvalJob(
-            cycle=cycle,
-            drive_set=drive_set_name,
-            strategy=strategy,
-            soc0=c.soc0,
-            horizon=ctx.config.nmpc.horizon,
-            lambda_file=str(lambda_file) if lambda_file else None,
-            policy_dir=str(policy_dir) if policy_dir else None,
-            trace_dir=str(traces),
-        )
-        for cycle, drive_set_name in cycles
-        for strategy in c.strategies
-    ]
+    dp_dir = ctx.inputs.get("dp")
+    train_dir = ctx.inputs.get("train")
+    lambda_file = str(dp_dir / "lambda.json") if dp_dir else None
+    policy_dir = str(train_dir / POLICY_DIR) if train_dir else None
+    horizon = ctx.config.nmpc.horizon
+    dp_grid = (ctx.config.dp.soc_points, ctx.config.dp.split_points) if c.dp_reference else None
+    # (strategy, variant, overrides) of every run on every cycle
+    runs: list[tuple[str, str, dict[str, Any]]] = [(strategy, "", {}) for strategy in c.strategies]
+    a = ctx.config.ablation
+    if "nmpc" in c.strategies:
+        runs += [("nmpc", f"N={n}", {"horizon": n}) for n in a.nmpc_horizons if n != horizon]
+        runs += [("nmpc", model, {"model": model}) for model in a.nmpc_models]
+        if a.nmpc_paper_lambda and dp_dir:
+            runs.append(("nmpc", "paper lambda", {"lambda_file": str(dp_dir / "lambda_quadratic.json")}))
+    if "dnn" in c.strategies and train_dir:
+        runs += [
+            ("dnn", f"seed {seed}", {"policy_dir": str(train_dir / f"{POLICY_DIR}_seed{seed}")})
+            for seed in a.dnn_seeds
+        ]
+    jobs = []
+    for cycle, drive_set_name in cycles:
+        for strategy, variant, overrides in runs:
+            job = {
+                "cycle": cycle,
+                "drive_set": drive_set_name,
+                "strategy": strategy,
+                "soc0": c.soc0,
+                "horizon": horizon,
+                "lambda_file": lambda_file,
+                "policy_dir": policy_dir,
+                "trace_dir": str(traces),
+                "variant": variant,
+                "dp_grid": dp_grid,
+                **overrides,
+            }
+            jobs.append(EvalJob(**job))
     results = run_jobs(jobs, workers=ctx.config.collect.workers, progress=progress_enabled(ctx.quiet))
     write_results(ctx.out_dir / "results.json", results)
     return {"runs": len(results)}
@@ -141,6 +207,50 @@ def _pil(ctx: StageContext) -> dict[str, Any]:
     return {"matches_host": report.to_json()["matches_host"]}
 
 
+FRONT_POINTS = 9
+"""Final SOCs at which the report's DP front is solved (the runs' own SOCs are added)."""
+FRONT_MARGIN = 0.01
+"""The front spans the runs' final SOCs widened by this much on each side."""
+
+
+def _fronts(ctx: StageContext, results: list[dict[str, Any]]) -> dict[str, tuple[str, Any, Any]]:
+    """The DP front (the DP to several final SOCs) of the first trained and untrained drive."""
+    import numpy as np
+
+    from hevmpc.cycles.route import DriveSet
+    from hevmpc.dp.reference import dp_references
+    from hevmpc.dp.settings import default_dp_settings, with_overrides
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    vehicle = Vehicle.default()
+    battery = vehicle.params.battery
+    grid = with_overrides(
+        default_dp_settings(), soc_points=ctx.config.dp.soc_points, split_points=ctx.config.dp.split_points
+    )
+    drives = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR)
+    fronts = {}
+    for drive_set, cycles in (("trained", drives.trained), ("untrained", drives.untrained)):
+        if not cycles:
+            continue
+        cycle = cycles[0]
+        runs = [r for r in results if r["cycle"] == cycle.name]
+        if not runs:
+            continue
+        finals = [r["soc_final"] for r in runs]
+        lo = max(battery.soc_lower, min(finals) - FRONT_MARGIN)
+        hi = min(battery.soc_upper, max(finals) + FRONT_MARGIN)
+        targets = sorted({*np.linspace(lo, hi, FRONT_POINTS).tolist(), *finals})
+        refs = dp_references(vehicle, cycle, ctx.config.evaluate.soc0, targets, settings=grid)
+        solved = [(t, r.fuel_kg) for t, r in zip(targets, refs, strict=True) if r is not None]
+        if solved:
+            fronts[drive_set] = (
+                cycle.name,
+                np.array([t for t, _ in solved]),
+                np.array([f for _, f in solved]),
+            )
+    return fronts
+
+
 def _report(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.reports.report import build_report
 
@@ -154,6 +264,16 @@ def _report(ctx: StageContext) -> dict[str, Any]:
         figures += sorted((ctx.inputs["train"] / POLICY_DIR).glob("*.png"))
         policy = json.loads((ctx.inputs["train"] / POLICY_DIR / "policy.json").read_text())
     pil = json.loads((ctx.inputs["pil"] / "pil.json").read_text()) if "pil" in ctx.inputs else None
+    info: dict[str, Any] = {
+        "code version": code_version(),
+        "strategies": ", ".join(ctx.config.evaluate.strategies),
+    }
+    if "dp" in ctx.inputs and (ctx.inputs["dp"] / "lambda.json").exists():
+        lam = json.loads((ctx.inputs["dp"] / "lambda.json").read_text())
+        info["NMPC lambda"] = (
+            f"{lam['form']}: lambda0 {lam['lambda0']:.1f} g/SOC, kb {lam['kb']:.0f}, ka {lam['ka']:.0f} "
+            f"at SOC_ref {lam['soc_ref']} ({lam.get('source', {}).get('method', 'average_drive')})"
+        )
     index = build_report(
         ctx.out_dir / "report",
         results,
@@ -161,7 +281,9 @@ def _report(ctx: StageContext) -> dict[str, Any]:
         extra_figures=figures,
         policy=policy,
         pil=pil,
-        run_info={"code version": code_version(), "strategies": ", ".join(ctx.config.evaluate.strategies)},
+        run_info=info,
+        fronts=_fronts(ctx, results),
+        quick=ctx.config.budget == "quick",
     )
     return {"index": str(index.relative_to(ctx.out_dir))}
 
@@ -193,14 +315,24 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             )
         )
         stages.append(
-            Stage("train", ("collect",), lambda c: c.train.model_dump(), _train, "network training")
+            Stage(
+                "train",
+                ("collect",),
+                lambda c: {**c.train.model_dump(), "dnn_seeds": c.ablation.dnn_seeds},
+                _train,
+                "network training",
+            )
         )
         upstream.append("train")
     stages.append(
         Stage(
             "evaluate",
             tuple(upstream),
-            lambda c: {**c.evaluate.model_dump(), "horizon": c.nmpc.horizon},
+            lambda c: {
+                **c.evaluate.model_dump(),
+                "horizon": c.nmpc.horizon,
+                "ablation": c.ablation.model_dump(),
+            },
             _evaluate,
             "every strategy on every drive",
         )
@@ -218,5 +350,17 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             )
         )
         report_inputs.append("pil")
-    stages.append(Stage("report", tuple(report_inputs), lambda c: {}, _report, "tables and figures"))
+    stages.append(
+        Stage(
+            "report",
+            tuple(report_inputs),
+            lambda c: {
+                "budget": c.budget,
+                "soc0": c.evaluate.soc0,
+                "grid": [c.dp.soc_points, c.dp.split_points],
+            },
+            _report,
+            "tables and figures",
+        )
+    )
     return stages

@@ -16,6 +16,7 @@ from hevmpc.vehicle.vehicle import Vehicle
 STRATEGY_COLOURS = {
     "rule": "tab:gray",
     "ecms": "tab:green",
+    "aecms": "tab:olive",
     "nmpc": "tab:blue",
     "dnn": "tab:red",
     "dp": "black",
@@ -93,6 +94,34 @@ def fuel_rate_boxplot(rates: dict[tuple[str, str], np.ndarray], path: Path) -> N
     ax.set_xticks(range(1, len(keys) + 1), [f"{s}\n{st}" for s, st in keys], fontsize=8)
     ax.set_ylabel("fuel rate while driving (g/s)")
     ax.set_title("Fuel-rate operating points by drive set and strategy")
+    fig.tight_layout()
+    fig.savefig(path, dpi=_DPI)
+    plt.close(fig)
+
+
+def fuel_vs_final_soc(
+    front_soc: np.ndarray,
+    front_fuel_kg: np.ndarray,
+    runs: list[tuple[str, float, float]],
+    title: str,
+    path: Path,
+) -> None:
+    """Fuel against final SOC: the DP front (the optimum to each final SOC) as a line, every
+    run as a labelled point. A point's height above the line at its own SOC is its fair gap."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(front_soc, front_fuel_kg * 1000.0, "k-", lw=1.2, label="DP front (final SOC held)")
+    for label, soc_final, fuel_kg in runs:
+        strategy = label.split(" ")[0]
+        marker = "o" if label == strategy else "x"
+        ax.plot(soc_final, fuel_kg * 1000.0, marker, color=_colour(strategy), ms=6)
+        ax.annotate(
+            label, (soc_final, fuel_kg * 1000.0), fontsize=7, xytext=(4, 3), textcoords="offset points"
+        )
+    ax.set_xlabel("final SOC (-)")
+    ax.set_ylabel("fuel (g)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)

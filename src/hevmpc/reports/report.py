@@ -12,7 +12,6 @@ import base64
 import html
 import json
 import shutil
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +22,7 @@ from hevmpc.reports import figures
 from hevmpc.vehicle.vehicle import Vehicle
 
 SET_ORDER = ("trained", "untrained", "standard")
-STRATEGY_ORDER = ("rule", "ecms", "nmpc", "dnn", "dp")
+STRATEGY_ORDER = ("rule", "ecms", "aecms", "nmpc", "dnn", "dp")
 # The paper's own figures (PARAMS.md), for the comparison section: its vehicle and route.
 PAPER = {
     "route_km": 9.6,
@@ -32,14 +31,47 @@ PAPER = {
     "dnn_vs_nmpc_fuel_gap_untrained_pct": "0.5-4.2",
     "pil_ms": {"rule": (0.053, 0.055, 0.062), "nmpc": (14.80, 18.32, 178.67), "dnn": (0.063, 0.068, 0.072)},
 }
+CAPTIONS = {
+    "drives": "The route's drives: speed against distance, trained and untrained conditions.",
+    "costtogo": "Paper Fig. 3a: the DP cost-to-go J_k(SOC) on the averaged trained drive.",
+    "lambda": "Paper Fig. 3b: dJ/dSOC averaged over time (Eq. 6) and its fits (Eq. 7); the NMPC's "
+    "lambda is the co-state along the trained drives' optima (Table 'Equivalence factor').",
+    "fig_drive_trained": "A trained drive: speed, SOC, cumulative fuel and split of every strategy.",
+    "fig_drive_untrained": "An untrained drive: speed, SOC, cumulative fuel and split of every strategy.",
+    "fig_engine_points_trained": "Engine operating points on the fuel-rate map, trained drive.",
+    "fig_engine_points_untrained": "Engine operating points on the fuel-rate map, untrained drive.",
+    "fig_fuel_rate_boxplot": "Paper Fig. 9: fuel rate while driving, by drive set and strategy.",
+    "fig_fuel_vs_soc_trained": "Fuel against final SOC on a trained drive: the line is the DP held to "
+    "each final SOC, the points are the runs (o: the study's strategies, x: ablations). A point's "
+    "height above the line at its own SOC is its fair gap; a point below it would be a bug.",
+    "fig_fuel_vs_soc_untrained": "Fuel against final SOC on an untrained drive (as above).",
+}
 
 
-def _gap_pct(run: dict[str, Any], reference: dict[str, Any]) -> float:
-    return 100.0 * (run["fuel_kg_soc_corrected"] / reference["fuel_kg_soc_corrected"] - 1.0)
+def main_runs(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The study's own run of each strategy (ablation variants left out)."""
+    return [r for r in results if not r.get("variant")]
+
+
+def _label(r: dict[str, Any]) -> str:
+    return str(r.get("label") or r["strategy"])
+
+
+def _gap(r: dict[str, Any]) -> float | None:
+    value = r.get("vs_dp_eq_pct")
+    return None if value is None else float(value)
+
+
+def _fmt(value: float | None, spec: str = "+.2f") -> str:
+    return "-" if value is None or not np.isfinite(value) else format(value, spec)
 
 
 def _order(strategy: str) -> int:
     return STRATEGY_ORDER.index(strategy) if strategy in STRATEGY_ORDER else len(STRATEGY_ORDER)
+
+
+def _label_order(label: str) -> tuple[int, str]:
+    return (_order(label.split(" ")[0]), label)
 
 
 class Table:
@@ -63,100 +95,158 @@ class Table:
         return f"<h3>{html.escape(self.title)}</h3><table><tr>{head}</tr>{body}</table>{note}"
 
 
+def _soc_corrected_gap(r: dict[str, Any], dp: dict[str, Any] | None) -> str:
+    if dp is None:
+        return "-"
+    return f"{100 * (r['fuel_kg_soc_corrected'] / dp['fuel_kg_soc_corrected'] - 1):+.2f}"
+
+
 def results_table(results: list[dict[str, Any]]) -> Table:
-    """Table II: per drive and strategy, with SOC-corrected fuel and the gap to DP."""
-    dp = {r["cycle"]: r["fuel_kg_soc_corrected"] for r in results if r["strategy"] == "dp"}
+    """Table II: per drive and strategy, ranked by the gap to the DP at the run's own final SOC."""
+    runs = main_runs(results)
+    dp = {r["cycle"]: r for r in runs if r["strategy"] == "dp"}
     rows = []
-    for r in sorted(results, key=lambda r: (SET_ORDER.index(r["set"]), r["cycle"], _order(r["strategy"]))):
-        ref = dp.get(r["cycle"])
-        gap = f"{100 * (r['fuel_kg_soc_corrected'] - ref) / ref:+.2f}" if ref else "-"
+    for r in sorted(
+        runs, key=lambda r: (SET_ORDER.index(r["set"]), r["cycle"], _gap(r) if _gap(r) is not None else 1e9)
+    ):
         rows.append(
             [
                 r["set"],
                 r["cycle"],
                 r["strategy"],
-                f"{r['soc_final']:.3f}",
                 f"{r['fuel_kg']:.4f}",
-                f"{r['cost_usd']:.3f}",
+                _fmt(_gap(r), "+.3f"),
+                f"{r['soc_final']:.3f}",
+                _fmt(r.get("nec_pct")),
+                "yes" if r.get("charge_sustaining") else "no",
                 f"{r['fuel_kg_soc_corrected']:.4f}",
-                gap,
+                _soc_corrected_gap(r, dp.get(r["cycle"])),
+                f"{r['cost_usd']:.3f}",
                 r["constraint_violations"],
                 r["fallbacks"],
             ]
         )
     return Table(
-        "Table II: results per drive and strategy",
+        "Table II: every run, ranked by fuel against the DP at its own final SOC",
         [
             "set",
             "drive",
             "strategy",
-            "SOC_f",
             "fuel kg",
-            "cost US$",
+            "vs DP eq. %",
+            "SOC_f",
+            "NEC %",
+            "J1711 CS",
             "SOC-corr. fuel kg",
-            "vs DP %",
+            "SOC-corr. vs DP %",
+            "cost US$",
             "violations",
             "fallbacks",
         ],
         rows,
-        "cost = 3.954 US$/kg x fuel + 0.169 US$/kWh x E x (1 - SOC_f) (PARAMS.md's reading of the paper); "
-        "SOC-corrected fuel prices the SOC change at the fuel it displaces (docs/model.md).",
+        "vs DP eq.: 100 x (fuel / fuel of the DP from the same SOC with its final SOC held at this run's, "
+        "- 1); no run can be below it by more than the DP's grid error (0.025 %, docs/dp.md). NEC: SAE J1711 "
+        "net energy change in % of the fuel energy; CS = |NEC| <= 1 %. The SOC-corrected columns price the "
+        "SOC change at a fixed rate (docs/model.md); that rate over-credits charge by about 16 % against the "
+        "DP's own marginal cost, so they are secondary. cost = 3.954 US$/kg x fuel + 0.169 US$/kWh x E x "
+        "(1 - SOC_f) (PARAMS.md).",
     )
 
 
-def headline_table(results: list[dict[str, Any]]) -> Table:
-    """Mean SOC-corrected fuel per drive set and strategy, and gaps to DP and NMPC."""
-    by: defaultdict[tuple[str, str], dict[str, Any]] = defaultdict(dict)
+def _by_set(results: list[dict[str, Any]]) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    out: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for r in results:
-        by[(r["set"], r["cycle"])][r["strategy"]] = r
+        out.setdefault(r["set"], {}).setdefault(_label(r), []).append(r)
+    return out
+
+
+def _summary_row(drive_set: str, label: str, runs: list[dict[str, Any]]) -> list[Any]:
+    gaps = [g for r in runs if (g := _gap(r)) is not None]
+    necs = [r["nec_pct"] for r in runs if r.get("nec_pct") is not None]
+    return [
+        drive_set,
+        label,
+        len(runs),
+        _fmt(float(np.mean(gaps)) if gaps else None, "+.3f"),
+        _fmt(float(np.max(gaps)) if gaps else None, "+.3f"),
+        f"{min(necs):+.2f} .. {max(necs):+.2f}" if necs else "-",
+        f"{sum(bool(r.get('charge_sustaining')) for r in runs)}/{len(runs)}",
+        f"{np.mean([r['fuel_kg'] for r in runs]):.4f}",
+        f"{np.mean([r['soc_final'] for r in runs]):.3f}",
+        sum(r["constraint_violations"] for r in runs),
+        sum(r["fallbacks"] for r in runs),
+    ]
+
+
+_SUMMARY_HEADER = [
+    "set",
+    "strategy",
+    "runs",
+    "vs DP eq. % (mean)",
+    "vs DP eq. % (max)",
+    "NEC % range",
+    "J1711 CS",
+    "fuel kg (mean)",
+    "SOC_f (mean)",
+    "violations",
+    "fallbacks",
+]
+
+
+def headline_table(results: list[dict[str, Any]]) -> Table:
+    """Per drive set, the strategies ranked by their mean gap to the DP at equal final SOC."""
     rows = []
-    for drive_set in SET_ORDER:
-        cycles = [c for (s, c) in by if s == drive_set]
-        if not cycles:
-            continue
-        strategies = sorted({st for c in cycles for st in by[(drive_set, c)]}, key=_order)
-        for st in strategies:
-            runs = [by[(drive_set, c)] for c in cycles if st in by[(drive_set, c)]]
-            fuel = np.mean([run[st]["fuel_kg_soc_corrected"] for run in runs])
-            gaps = {}
-            for ref in ("dp", "nmpc", "rule"):
-                pairs = [(run[st], run[ref]) for run in runs if ref in run]
-                gaps[ref] = f"{np.mean([_gap_pct(a, b) for a, b in pairs]):+.2f}" if pairs else "-"
+    for drive_set, by_label in sorted(
+        _by_set(main_runs(results)).items(), key=lambda x: SET_ORDER.index(x[0])
+    ):
+        ranked = sorted(by_label.items(), key=lambda x: np.mean([_gap(r) or 0.0 for r in x[1]]))
+        rows += [_summary_row(drive_set, label, runs) for label, runs in ranked]
+    return Table(
+        "Headline: fuel against the DP held to each run's own final SOC",
+        _SUMMARY_HEADER,
+        rows,
+        "Ranked by the mean gap per drive set. J1711 CS: runs whose net energy change is within 1 % of the "
+        "fuel energy. The DP row is the charge-sustaining DP (penalty final condition) against the hard one "
+        "at its own final SOC: its gap is the two final conditions' difference, within the grid error.",
+    )
+
+
+def ablation_table(results: list[dict[str, Any]]) -> Table | None:
+    """The NMPC's horizon, model and lambda, and the DNN's training seed, against the DP."""
+    labelled = {(r["set"], _label(r)) for r in results if r.get("variant")}
+    if not labelled:
+        return None
+    families = {label.split(" ")[0] for _, label in labelled}
+    rows: list[list[Any]] = []
+    by_set = _by_set([r for r in results if r["strategy"] in families])
+    for drive_set, by_label in sorted(by_set.items(), key=lambda x: SET_ORDER.index(x[0])):
+        rows += [
+            _summary_row(drive_set, label, by_label[label]) for label in sorted(by_label, key=_label_order)
+        ]
+        dnn = [label for label in by_label if label.split(" ")[0] == "dnn"]
+        if len(dnn) > 1:
+            means = [np.mean([_gap(r) or 0.0 for r in by_label[label]]) for label in dnn]
             rows.append(
-                [
-                    drive_set,
-                    st,
-                    len(runs),
-                    f"{fuel:.4f}",
-                    gaps["dp"],
-                    gaps["nmpc"],
-                    gaps["rule"],
-                    sum(run[st]["constraint_violations"] for run in runs),
-                    sum(run[st]["fallbacks"] for run in runs),
-                ]
+                [drive_set, f"dnn over {len(dnn)} seeds", "", f"{np.mean(means):+.3f} +- {np.std(means):.3f}"]
+                + [""] * (len(_SUMMARY_HEADER) - 4)
             )
     return Table(
-        "Headline: mean SOC-corrected fuel by drive set",
-        [
-            "set",
-            "strategy",
-            "drives",
-            "fuel kg",
-            "vs DP %",
-            "vs NMPC %",
-            "vs rule %",
-            "violations",
-            "fallbacks",
-        ],
+        "Ablations: preview, prediction model, lambda and training seed",
+        _SUMMARY_HEADER,
         rows,
+        "nmpc: the study's NMPC (N = 10, smooth model, co-state lambda); N=k: the same at horizon k; "
+        "polynomial: the paper's Eq. 2 prediction model; paper lambda: the paper's Eq. 7 fit on the averaged "
+        "drive. dnn seed S: the chosen structure retrained with seed S (mean +- standard deviation over "
+        "seeds).",
     )
 
 
 def timing_table(results: list[dict[str, Any]], pil: dict[str, Any] | None) -> Table:
     """Table III: decision time per strategy (host), with the PIL target's beside it."""
     rows = []
-    for st in sorted({r["strategy"] for r in results}, key=_order):
-        runs = [r for r in results if r["strategy"] == st]
+    runs_all = main_runs(results)
+    for st in sorted({r["strategy"] for r in runs_all}, key=_order):
+        runs = [r for r in runs_all if r["strategy"] == st]
         steps = np.array([r["steps"] for r in runs], dtype=float)
         mean = float(np.sum([r["compute_us"]["mean"] * r["steps"] for r in runs]) / steps.sum())
         row = [
@@ -164,6 +254,7 @@ def timing_table(results: list[dict[str, Any]], pil: dict[str, Any] | None) -> T
             f"{min(r['compute_us']['min'] for r in runs):.1f}",
             f"{mean:.1f}",
             f"{np.median([r['compute_us']['median'] for r in runs]):.1f}",
+            f"{max(r['compute_us']['p99'] for r in runs):.1f}",
             f"{max(r['compute_us']['max'] for r in runs):.1f}",
         ]
         if pil is not None:
@@ -171,14 +262,15 @@ def timing_table(results: list[dict[str, Any]], pil: dict[str, Any] | None) -> T
             row += [f"{p['us_min']:.1f} / {p['us_mean']:.1f} / {p['us_max']:.1f}" if p else "-"]
             row += [f"{p['instructions_mean']:.0f}" if p and p.get("instructions_mean") is not None else "-"]
         rows.append(row)
-    header = ["strategy", "min us", "mean us", "median us", "max us"]
+    header = ["strategy", "min us", "mean us", "median us", "p99 us (worst run)", "max us"]
     if pil is not None:
-        header += [f"PIL {pil.get('target', '')} us min/mean/max", "PIL instructions/step"]
+        header += [f"PIL {pil.get('target', '')} us min / mean / max", "PIL instructions / step"]
     return Table(
         "Table III: decision time per step",
         header,
         rows,
-        "Host: Python, measured by the simulator with perf_counter_ns on a shared 2-core machine.",
+        "Host: Python, measured by the simulator with perf_counter_ns on a shared 2-core machine; p99 is "
+        "the largest of the runs' 99th percentiles (a single scheduler stall shows in max, not in p99).",
     )
 
 
@@ -194,40 +286,99 @@ def hyperparameter_table(policy: dict[str, Any] | None) -> Table | None:
     return Table("Table I: DNN hyper-parameters", ["hyper-parameter", "value"], rows)
 
 
+def _mean_gap(results: list[dict[str, Any]], drive_set: str | None, label: str) -> float | None:
+    gaps = [
+        g
+        for r in results
+        if (drive_set is None or r["set"] == drive_set) and _label(r) == label and (g := _gap(r)) is not None
+    ]
+    return float(np.mean(gaps)) if gaps else None
+
+
 def paper_comparison(results: list[dict[str, Any]]) -> Table:
-    def mean_gap(drive_set: str | None, a: str, b: str) -> str:
-        by: defaultdict[str, dict[str, float]] = defaultdict(dict)
-        for r in results:
-            if drive_set is None or r["set"] == drive_set:
-                by[r["cycle"]][r["strategy"]] = r["fuel_kg_soc_corrected"]
-        gaps = [100 * (v[a] / v[b] - 1) for v in by.values() if a in v and b in v]
-        return f"{np.mean(gaps):+.2f}" if gaps else "-"
+    def diff(drive_set: str | None, a: str, b: str) -> str:
+        ga, gb = _mean_gap(results, drive_set, a), _mean_gap(results, drive_set, b)
+        return _fmt(ga - gb if ga is not None and gb is not None else None)
 
     rows: list[list[Any]] = [
-        ["NMPC fuel vs rule, %", f"-{PAPER['nmpc_vs_rule_fuel_saving_pct']}", mean_gap(None, "nmpc", "rule")],
         [
-            "DNN-MPC fuel vs NMPC, trained, %",
-            f"{PAPER['dnn_vs_nmpc_fuel_gap_trained_pct']}",
-            mean_gap("trained", "dnn", "nmpc"),
+            "NMPC fuel vs rule, % points",
+            f"-{PAPER['nmpc_vs_rule_fuel_saving_pct']}",
+            diff(None, "nmpc", "rule"),
         ],
         [
-            "DNN-MPC fuel vs NMPC, untrained, %",
+            "DNN-MPC fuel vs NMPC, trained, % points",
+            f"{PAPER['dnn_vs_nmpc_fuel_gap_trained_pct']}",
+            diff("trained", "dnn", "nmpc"),
+        ],
+        [
+            "DNN-MPC fuel vs NMPC, untrained, % points",
             PAPER["dnn_vs_nmpc_fuel_gap_untrained_pct"],
-            mean_gap("untrained", "dnn", "nmpc"),
+            diff("untrained", "dnn", "nmpc"),
         ],
     ]
     return Table(
         "Beside the paper (a different vehicle and route: shapes, not values)",
         ["figure", "paper", "this run"],
         rows,
-        "Paper: its own Hyundai P2 hybrid on a 9.6 km Daegu route; ours: the public stand-in vehicle "
-        "and route. Our gaps use SOC-corrected fuel; the paper compares raw fuel at near-equal final SOC.",
+        "Paper: its own Hyundai P2 hybrid on a 9.6 km Daegu route; ours: the public stand-in vehicle and "
+        "route. Ours: differences of the mean gaps to the DP at each run's own final SOC; the paper compares "
+        "raw fuel at near-equal final SOC.",
     )
+
+
+def opening(results: list[dict[str, Any]], quick: bool) -> str:
+    """The report's first paragraph: what is compared, on what, and the main findings in numbers."""
+    runs = main_runs(results)
+    sets = _by_set(runs)
+    counts = {s: len({r["cycle"] for r in runs if r["set"] == s}) for s in sets}
+    strategies = sorted({r["strategy"] for r in runs}, key=_order)
+    soc0 = sorted({round(r["soc_initial"], 3) for r in runs})
+    parts = [
+        f"{', '.join(strategies)} on {counts.get('trained', 0)} trained and {counts.get('untrained', 0)} "
+        f"untrained drives of the route and {counts.get('standard', 0)} standard cycles, from SOC "
+        f"{', '.join(str(x) for x in soc0)}. Every run is judged against the DP on the same drive held to "
+        "the run's own final SOC (vs DP eq.), and for charge sustenance by SAE J1711 (|NEC| <= 1 %)."
+    ]
+    for drive_set in ("trained", "untrained", "standard"):
+        if drive_set not in sets:
+            continue
+        ranked = sorted(
+            (
+                (label, g)
+                for label in sets[drive_set]
+                if label != "dp" and (g := _mean_gap(runs, drive_set, label)) is not None
+            ),
+            key=lambda x: x[1],
+        )
+        cs = sum(
+            bool(r.get("charge_sustaining"))
+            for lab in sets[drive_set]
+            for r in sets[drive_set][lab]
+            if lab != "dp"
+        )
+        total = sum(len(sets[drive_set][lab]) for lab in sets[drive_set] if lab != "dp")
+        parts.append(
+            f"{drive_set.capitalize()}: "
+            + ", ".join(f"{label} {g:+.2f} %" for label, g in ranked)
+            + f" above the DP; {cs} of {total} runs charge-sustaining."
+        )
+    n1, n10 = _mean_gap(results, None, "nmpc N=1"), _mean_gap(results, None, "nmpc")
+    if n1 is not None and n10 is not None:
+        parts.append(
+            f"Preview: over all drives the NMPC is {n1:+.2f} % above the DP at N = 1, {n10:+.2f} % at N = 10."
+        )
+    text = " ".join(parts)
+    if quick:
+        text = (
+            "QUICK RUN (--quick: few drives, coarse DP grid, small training budget): not for citing. " + text
+        )
+    return text
 
 
 def _embed(path: Path) -> str:
     data = base64.b64encode(path.read_bytes()).decode()
-    caption = html.escape(path.stem)
+    caption = html.escape(CAPTIONS.get(path.stem, path.stem))
     return f"<figure><img src='data:image/png;base64,{data}'/><figcaption>{caption}</figcaption></figure>"
 
 
@@ -240,9 +391,14 @@ def build_report(
     policy: dict[str, Any] | None = None,
     pil: dict[str, Any] | None = None,
     run_info: dict[str, Any] | None = None,
+    fronts: dict[str, tuple[str, np.ndarray, np.ndarray]] | None = None,
+    quick: bool = False,
 ) -> Path:
-    """Write ``index.html`` and ``report.md`` (and the PNGs) into ``report_dir``."""
+    """Write ``index.html`` and ``report.md`` (and the PNGs) into ``report_dir``. ``fronts`` maps
+    a drive set to (drive, final SOCs, DP fuel kg at each) for the fuel-against-final-SOC figure."""
     report_dir.mkdir(parents=True, exist_ok=True)
+    all_results = results
+    results = main_runs(results)
     vehicle = Vehicle.default()
     pngs: list[Path] = []
     for source in extra_figures or []:
@@ -287,20 +443,32 @@ def build_report(
         figures.fuel_rate_boxplot(rates, path)
         pngs.append(path)
 
-    tables = [t for t in (hyperparameter_table(policy),) if t is not None]
-    tables += [
-        headline_table(results),
-        results_table(results),
-        timing_table(results, pil),
-        paper_comparison(results),
+    soc_figures = []
+    for drive_set, (cycle, front_soc, front_fuel) in (fronts or {}).items():
+        points = [(_label(r), r["soc_final"], r["fuel_kg"]) for r in all_results if r["cycle"] == cycle]
+        path = report_dir / f"fig_fuel_vs_soc_{drive_set}.png"
+        figures.fuel_vs_final_soc(
+            front_soc, front_fuel, points, f"{cycle} ({drive_set}): fuel against final SOC", path
+        )
+        soc_figures.append(path)
+    pngs = soc_figures + pngs
+
+    tables = [
+        headline_table(all_results),
+        *[t for t in (ablation_table(all_results),) if t is not None],
+        results_table(all_results),
+        timing_table(all_results, pil),
+        paper_comparison(all_results),
+        *[t for t in (hyperparameter_table(policy),) if t is not None],
     ]
 
-    title = "hevmpc study report"
+    title = "hevmpc study report" + (" (QUICK RUN)" if quick else "")
     info = run_info or {}
-    md = [f"# {title}", ""]
+    summary = opening(all_results, quick)
+    md = [f"# {title}", "", summary, ""]
     md += [f"- {k}: {v}" for k, v in info.items()] + [""]
     md += [t.markdown() for t in tables]
-    md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
+    md += ["## Figures", ""] + [f"![{CAPTIONS.get(p.stem, p.stem)}]({p.name})" for p in pngs]
     (report_dir / "report.md").write_text("\n".join(md) + "\n")
 
     css = (
@@ -312,7 +480,7 @@ def build_report(
     body = "".join(t.html() for t in tables) + "<h2>Figures</h2>" + "".join(_embed(p) for p in pngs)
     page = (
         f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{title}</title><style>{css}</style></head>"
-        f"<body><h1>{title}</h1><ul>{info_html}</ul>{body}</body></html>\n"
+        f"<body><h1>{title}</h1><p>{html.escape(summary)}</p><ul>{info_html}</ul>{body}</body></html>\n"
     )
     index = report_dir / "index.html"
     index.write_text(page)
