@@ -22,6 +22,10 @@ EFFICIENCY_ROW_0 = (
     "[54.17, 56.09, 59.74, 62.16, 64.71, 64.88, 66.49, 68.30, 63.07, 63.07, "
     "87.76, 84.71, 79.49, 78.10, 76.56, 75.09, 73.90, 71.33, 63.88, 59.75],"
 )
+ENGINE_MAX_TORQUE = (
+    "max_torque_nm = [112.32, 134.16, 146.64, 158.34, 165.36, 162.24, 159.12, 159.9, 165.36, 164.58, "
+    "160.68, 151.32]"
+)
 MOTOR_TORQUES = (
     "map_torque_nm = [-212.4, -188.8, -165.2, -141.6, -118.0, -94.4, -70.8, -47.2, -23.6, 0.0, "
     "23.6, 47.2, 94.4, 118.0, 141.6, 165.2, 188.8, 212.4, 256.7, 274.4]"
@@ -162,6 +166,18 @@ CASES = [
         "max_torque_nm = [",
         r"engine\.max_torque_nm: has 11 entries, expected 12 \(one per entry of map_speed_rpm\)",
     ),
+    (
+        "max_torque_nm = [112.32, 134.16, 146.64, 158.34, 165.36,",
+        "max_torque_nm = [112.32, 134.16, 146.64, 158.34, 180.0,",
+        r"engine: max_torque_nm\[4\] = 180\.0 is beyond the fuel map's top row \(171\.6\): "
+        r"the map must cover the torque limits",
+    ),
+    (
+        ENGINE_MAX_TORQUE,
+        "max_torque_nm = [10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 20.0]",
+        r"engine: fuel_map_ugpj points within max_torque_nm: 1, the control-oriented fit \(paper Eq\. 2\) "
+        r"needs at least 6",
+    ),
     ("fuel_density_kgpl = 0.749", "fuel_density_kgpl = 0", r"engine\.fuel_density_kgpl: must be positive"),
     (
         "lower_heating_value_jpkg = 42.6e6",
@@ -214,6 +230,16 @@ CASES = [
         "max_generator_torque_nm = [170.0, ",
         "max_generator_torque_nm = [",
         r"motor\.max_generator_torque_nm: has 17 entries, expected 18 \(one per entry of map_speed_rpm\)",
+    ),
+    (
+        "max_motor_torque_nm = [274.4,",
+        "max_motor_torque_nm = [300.0,",
+        r"motor: max_motor_torque_nm\[0\] = 300\.0 is beyond the map's top torque \(274\.4\)",
+    ),
+    (
+        "max_generator_torque_nm = [170.0, 170.0, 170.0,",
+        "max_generator_torque_nm = [170.0, 170.0, 250.0,",
+        r"motor: max_generator_torque_nm\[2\] = 250\.0 is beyond the map's lowest torque \(-212\.4\)",
     ),
     # battery
     (
@@ -372,6 +398,22 @@ def test_every_number_of_the_file_is_checked_for_nan(tmp_path):
         message = refusal(tmp_path, _toml(data))
         assert ".".join(path) in message, message
         assert "got nan" in message or "valid integer" in message, message  # degrees are integers
+
+
+def test_motor_limits_enclosing_too_few_map_points_are_refused(tmp_path):
+    data = tomllib.loads(TEXT)
+    data["motor"] = {
+        "map_speed_rpm": [0, 1000],
+        "map_torque_nm": [-10.0, 0.0, 10.0],
+        "efficiency_map_pct": [[80.0, 80.0, 80.0], [90.0, 90.0, 90.0]],
+        "max_motor_torque_nm": [5.0, 5.0],
+        "max_generator_torque_nm": [5.0, 5.0],
+    }
+    message = refusal(tmp_path, _toml(data))
+    assert (
+        "motor: efficiency_map_pct points within max_motor_torque_nm and max_generator_torque_nm: 2"
+        in message
+    )
 
 
 def test_binary_file_is_refused(tmp_path):

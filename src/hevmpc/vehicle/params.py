@@ -40,6 +40,9 @@ extrapolated zero-torque row use the first two points)."""
 MAX_POLY_DEGREE = 5
 """The paper fits cubics; above a quintic, least squares over a SOC window is ill-conditioned
 (NumPy's RankWarning on narrow windows) and the polynomial oscillates between the table points."""
+MIN_FIT_POINTS = 6
+"""The control-oriented model fits the paper's Eq. 2 quadratics (six coefficients) to the map points
+inside the torque limits: fewer points leave them undetermined."""
 UG_PER_KG = 1e9
 """Micrograms per kilogram: brake-specific fuel use (ug/J) against the heating value (J/kg)."""
 
@@ -126,6 +129,16 @@ def _table_shape(table: list[list[float]], info: ValidationInfo, rows: str, colu
             )
 
 
+def _within_map(key: str, limits: list[float], most: float, what: str) -> None:
+    """A torque limit curve stays inside its map's torque axis (``most`` in magnitude)."""
+    for k, limit in enumerate(limits):
+        if limit > most:
+            raise _fail(
+                "out_of_range",
+                f"{key}[{k}] = {limit} is beyond {what}: the map must cover the torque limits",
+            )
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -190,6 +203,16 @@ class Engine(_Frozen):
                 f"idle_speed_rpm = {self.idle_speed_rpm} must be below the map's top speed "
                 f"(map_speed_rpm ends at {self.map_speed_rpm[-1]})",
             )
+        # above its top row the map is held at its edge: torque for no extra fuel
+        top = self.map_torque_nm[-1]
+        _within_map("max_torque_nm", self.max_torque_nm, top, f"the fuel map's top row ({top})")
+        inside = sum(t <= limit for t in self.map_torque_nm for limit in self.max_torque_nm)
+        if inside < MIN_FIT_POINTS:
+            raise _fail(
+                "too_few_points",
+                f"fuel_map_ugpj points within max_torque_nm: {inside}, the control-oriented fit "
+                f"(paper Eq. 2) needs at least {MIN_FIT_POINTS}",
+            )
         # energy conservation: brake efficiency 1 / (BSFC x LHV) cannot exceed 1
         least_ugpj = UG_PER_KG / self.lower_heating_value_jpkg
         bsfc = np.asarray(self.fuel_map_ugpj)
@@ -239,6 +262,27 @@ class Motor(_Frozen):
     def _one_per_speed(cls, values: list[float], info: ValidationInfo) -> list[float]:
         _one_per(values, info, "map_speed_rpm")
         return values
+
+    @model_validator(mode="after")
+    def _check(self) -> Motor:
+        # beyond its torque axis the map is held at its edge: torque for no extra power
+        low, high = self.map_torque_nm[0], self.map_torque_nm[-1]
+        _within_map("max_motor_torque_nm", self.max_motor_torque_nm, high, f"the map's top torque ({high})")
+        _within_map(
+            "max_generator_torque_nm", self.max_generator_torque_nm, -low, f"the map's lowest torque ({low})"
+        )
+        inside = sum(
+            -gen <= t <= mot
+            for mot, gen in zip(self.max_motor_torque_nm, self.max_generator_torque_nm, strict=True)
+            for t in self.map_torque_nm
+        )
+        if inside < MIN_FIT_POINTS:
+            raise _fail(
+                "too_few_points",
+                f"efficiency_map_pct points within max_motor_torque_nm and max_generator_torque_nm: "
+                f"{inside}, the control-oriented fit (paper Eq. 2) needs at least {MIN_FIT_POINTS}",
+            )
+        return self
 
 
 class Battery(_Frozen):
