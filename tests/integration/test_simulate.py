@@ -86,6 +86,9 @@ def test_save_load_roundtrip(tmp_path, vehicle, urban):
         assert np.array_equal(col, back.columns[name]), name
     assert back.summary()["fuel_kg"] == traj.summary()["fuel_kg"]
     assert len(traj.to_dataframe()) == traj.steps
+    assert traj.steps == len(urban.time_s) - 1  # N samples, N - 1 steps (rows)
+    cells = [c for row in csv.reader((tmp_path / "trace.csv").read_text().splitlines()) for c in row[1:]]
+    assert "238.7" in cells and not any(c.endswith(".0") or len(c) > 24 for c in cells[24:])  # shortest repr
 
 
 @pytest.mark.parametrize("name", ["udds", "wltc3"])

@@ -402,3 +402,42 @@ def test_every_decision_in_the_unit_interval(vehicle, steps, policy):
             for soc in (0.4, 0.401, 0.6, 0.8):
                 u = p.decide(steps.obs(k, soc)).u
                 assert 0.0 <= u <= 1.0 and math.isfinite(u)
+
+
+def test_shipped_lambda_was_made_for_the_default_vehicle(vehicle):
+    """The packaged lambda names the default vehicle's content hash (a new vehicle parameter
+    changes the hash: rerun tools/make_default_lambda.py)."""
+    lam, origin = load_equivalence_factor(vehicle)
+    assert origin == "default_lambda.json"
+    assert lam.source["vehicle_sha256"] == vehicle.content_hash
+
+
+def test_lambda_for_another_vehicle_is_refused_and_a_changed_vehicle_gets_its_own(
+    vehicle, tmp_path, monkeypatch
+):
+    from tests.conftest import urban_cycle
+
+    from hevmpc.cycles.route import builtin
+
+    bigger = vehicle.with_params({"battery.capacity_as": 2 * vehicle.params.battery.capacity_as})
+    path = tmp_path / "lambda.json"
+    lam, _ = load_equivalence_factor(vehicle)
+    lam.to_json(path)
+    with pytest.raises(InputError, match="another vehicle"):
+        NmpcPolicy(bigger, horizon=2, lambda_file=path)
+    assert (
+        NmpcPolicy(bigger, horizon=2, lambda_file=path, allow_other_vehicle=True).lambda_origin
+        == f"file:{path}"
+    )
+    # no lambda given: one is derived for the changed vehicle (on stand-in drives here) and cached
+    monkeypatch.setenv("HEVMPC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(
+        builtin, "builtin_trained_drives", lambda: [urban_cycle(225, 14.0, "a"), urban_cycle(150, 18.0, "b")]
+    )
+    policy = NmpcPolicy(bigger, horizon=2)
+    assert policy.lambda_origin.startswith("derived for this vehicle")
+    derived = policy.problem.describe()["lambda"]
+    assert derived["lambda0"] < 0 and derived["lambda0"] != lam.lambda0
+    assert len(list((tmp_path / "cache" / "lambda").glob("*.json"))) == 1
+    monkeypatch.setattr(builtin, "builtin_trained_drives", lambda: pytest.fail("the cache was not used"))
+    assert NmpcPolicy(bigger, horizon=2).problem.describe()["lambda"] == derived

@@ -36,6 +36,8 @@ from hevmpc.sim.trajectory import Trajectory
 from hevmpc.vehicle.vehicle import Vehicle
 
 G_PER_KG = 1000.0
+VEHICLE_KEY = "vehicle_sha256"
+"""The key of ``EquivalenceFactor.source`` naming the vehicle a lambda was made for."""
 
 
 @dataclass(frozen=True)
@@ -87,10 +89,11 @@ class DpRun:
             plot_lambda(self.profile, self.fits, self.default_form, out / "lambda.png")
 
 
-def lambda_source(result: DpResult, cycle: Cycle) -> dict[str, Any]:
-    """Where a fit comes from: cycle, model, grid, final condition, code version."""
+def lambda_source(result: DpResult, cycle: Cycle, vehicle: Vehicle | None = None) -> dict[str, Any]:
+    """Where a fit comes from: cycle, vehicle, model, grid, final condition, code version."""
     s = result.settings
     return {
+        **({"vehicle": vehicle.params.name, VEHICLE_KEY: vehicle.content_hash} if vehicle else {}),
         "cycle": cycle.name,
         "cycle_source": cycle.source,
         "duration_s": cycle.duration_s,
@@ -107,12 +110,12 @@ def lambda_source(result: DpResult, cycle: Cycle) -> dict[str, Any]:
 
 
 def equivalence_from_result(
-    result: DpResult, cycle: Cycle, settings: DpSettings | None = None
+    result: DpResult, cycle: Cycle, settings: DpSettings | None = None, vehicle: Vehicle | None = None
 ) -> tuple[LambdaProfile, dict[str, LambdaFit]]:
     """Eq. 6 profile of a DP result and both fits (SOC_ref = the DP's initial SOC, as the paper)."""
     s = settings or result.settings
     profile = lambda_profile(result, s.lambda_min_valid_fraction)
-    fits = fit_all(profile, result.soc_target, s.lambda_fit_soc_range, lambda_source(result, cycle))
+    fits = fit_all(profile, result.soc_target, s.lambda_fit_soc_range, lambda_source(result, cycle, vehicle))
     return profile, fits
 
 
@@ -131,13 +134,13 @@ def run_dp(
     result = problem.solve(soc0, soc_target=soc_target)
     policy = DpPolicy(vehicle, problem=problem, result=result)
     trajectory = simulate(cycle, policy, soc0=result.soc0, vehicle=vehicle)
-    profile, fits = equivalence_from_result(result, cycle, settings)
+    profile, fits = equivalence_from_result(result, cycle, settings, vehicle)
     costate = costate_along(result)
     costate_lam = costate_factor(
         {cycle.name: float(np.nanmedian(costate))},
         settings.lambda_restoring_slope_g,
         result.soc_target,
-        lambda_source(result, cycle),
+        lambda_source(result, cycle, vehicle),
     )
     return DpRun(result, trajectory, profile, fits, settings.lambda_form, costate_lam, settings.lambda_method)
 
@@ -173,11 +176,13 @@ def costate_lambda(
     soc_ref: float | None = None,
 ) -> tuple[EquivalenceFactor, dict[str, Any]]:
     """The charge-sustaining lambda of a set of drives (``costate_factor``): each drive's DP from
-    SOC_ref with the final SOC held there (hard), the median co-state along its optimum.
-    Returns the factor and a per-drive table (fuel, co-state median and 10-90 % range)."""
+    SOC_ref back to SOC_ref (the settings' final condition: with ``penalty`` J is finite on the
+    whole grid, so the co-state exists on every step; ``hard`` gives the same within 0.1 g), the
+    median co-state along its optimum. Returns the factor and a per-drive table (fuel, co-state
+    median and 10-90 % range)."""
     from hevmpc.dp.settings import with_overrides
 
-    s = with_overrides(settings or default_dp_settings(), model="plant", final_soc_method="hard")
+    s = with_overrides(settings or default_dp_settings(), model="plant")
     ref = vehicle.params.battery.soc_reference if soc_ref is None else float(soc_ref)
     medians: dict[str, float] = {}
     table: dict[str, Any] = {}
@@ -185,6 +190,8 @@ def costate_lambda(
         result = DpProblem(vehicle, cycle, s).solve(ref)
         costate = costate_along(result)
         costate = costate[np.isfinite(costate)]
+        if costate.size == 0:
+            raise ValueError(f"cycle {cycle.name!r}: no step with a finite co-state along the DP optimum")
         medians[cycle.name] = float(np.median(costate))
         table[cycle.name] = {
             "dp_fuel_kg": result.fuel_kg,
@@ -193,10 +200,12 @@ def costate_lambda(
             "costate_p90_g": float(np.percentile(costate, 90)),
         }
     source = {
+        "vehicle": vehicle.params.name,
+        VEHICLE_KEY: vehicle.content_hash,
         "drives": len(cycles),
         "soc_points": s.soc_points,
         "split_points": s.split_points,
-        "final_soc_method": "hard",
+        "final_soc_method": s.final_soc_method,
         "soc0": ref,
         "hevmpc_version": __version__,
     }

@@ -1,9 +1,12 @@
 """The result of a simulation: a trajectory that saves, loads, summarises and tabulates itself.
 
-``trace.csv`` has one row per step; ``soc`` is the value at the start of the step, so row k+1
-follows from row k by the plant's Eq. 3 with that row's ``battery_power_w``, ``battery_voc_v`` and
-``battery_r_ohm``. Numbers are written with 17 significant digits, which round-trips a double
-exactly, so the identities can be checked from the file alone.
+``trace.csv`` has one row per step: a cycle of N samples has N - 1 steps, so N - 1 rows (row k is
+the step from sample k to k+1, at ``time_s`` of sample k). ``speed_mps`` is the step's mean speed
+(the mean of its two samples), ``accel_mps2`` the forward difference. ``soc`` is the value at the
+start of the step, so row k+1 follows from row k by the plant's Eq. 3 with that row's
+``battery_power_w``, ``battery_voc_v`` and ``battery_r_ohm``. Numbers are written in the shortest
+form that reads back as the same double (``238.7``, not ``238.69999999999999``), so the identities
+can be checked from the file alone.
 
 Two figures make strategies that end at different SOC comparable (SPEC ``summary.json``):
 
@@ -97,6 +100,12 @@ def is_charge_sustaining(nec_pct: float) -> bool:
     return abs(nec_pct) <= J1711_NEC_TOLERANCE_PCT
 
 
+def _shortest(x: float) -> str:
+    """The shortest text that reads back as ``x`` exactly (``repr``), integers without ``.0``."""
+    text = repr(x)
+    return text[:-2] if text.endswith(".0") else text
+
+
 def compute_stats_us(compute_us: NDArray[np.float64]) -> dict[str, float]:
     if compute_us.size == 0:
         return {"min": 0.0, "mean": 0.0, "median": 0.0, "p99": 0.0, "max": 0.0}
@@ -176,6 +185,8 @@ class Trajectory:
             "policy": self.policy_settings,
             "vehicle": {
                 "name": p.name,
+                "content_sha256": self.vehicle.content_hash,
+                "mass_kg": p.chassis.mass_kg,
                 "battery_capacity_as": p.battery.capacity_as,
                 "battery_energy_kwh": p.battery.energy_kwh,
                 "soc_lower": p.battery.soc_lower,
@@ -199,7 +210,7 @@ class Trajectory:
             writer.writerow(TRACE_COLUMNS)
             cols = [self.columns[name] for name in TRACE_COLUMNS]
             for row in zip(*cols, strict=True):
-                writer.writerow([format(float(x), ".17g") for x in row])
+                writer.writerow([_shortest(float(x)) for x in row])
         (out / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
 
     @classmethod

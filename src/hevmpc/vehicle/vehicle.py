@@ -13,9 +13,14 @@ each step's demanded shaft torque and shaft speed follow from it. Choices the pa
 
 from __future__ import annotations
 
+import copy
 import functools
+import hashlib
+import json
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,7 +71,43 @@ class Vehicle:
 
     @classmethod
     def default(cls) -> Vehicle:
+        """The default vehicle (``default_vehicle.toml``), built once."""
         return _default_vehicle()
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Vehicle:
+        """A vehicle from its TOML file (validated: a bad key or value is an InputError)."""
+        return cls(load_vehicle(path))
+
+    def with_params(self, changes: dict[str, Any]) -> Vehicle:
+        """A copy with parameters changed by dotted key, e.g. ``{"battery.capacity_as": 25326.0}``,
+        validated as a vehicle file is (an unknown key or impossible value is an InputError)."""
+        from pydantic import ValidationError
+
+        from hevmpc.errors import InputError
+        from hevmpc.settings_io import describe_validation_error
+
+        data = copy.deepcopy(self.params.model_dump(mode="python"))
+        for key, value in changes.items():
+            *tables, leaf = key.split(".")
+            node = data
+            for table in tables:
+                if not isinstance(node.get(table), dict):
+                    raise InputError(f"vehicle parameter {key!r}: no table {table!r}")
+                node = node[table]
+            if leaf not in node:
+                raise InputError(f"vehicle parameter {key!r}: unknown key")
+            node[leaf] = value
+        try:
+            return Vehicle(VehicleParams.model_validate(data))
+        except ValidationError as exc:
+            raise InputError(f"vehicle parameters: {describe_validation_error(exc)}") from None
+
+    @cached_property
+    def content_hash(self) -> str:
+        """SHA-256 of the validated parameters (what a lambda, policy or dataset was made for)."""
+        text = json.dumps(self.params.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()
 
     @property
     def sample_time_s(self) -> float:

@@ -130,3 +130,8 @@ def builtin_drive(name: str) -> Cycle:
     if name not in cycles:
         raise InputError(f"unknown route drive {name!r}: built-in route drives are {', '.join(cycles)}")
     return cycles[name]
+
+
+def builtin_trained_drives() -> list[Cycle]:
+    """The built-in trained drives (``route-trained-01`` ...), in order."""
+    return [cycle for name, cycle in _builtin_cycles().items() if name.startswith(f"route-{TRAINED}-")]
