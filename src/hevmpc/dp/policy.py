@@ -25,6 +25,8 @@ _ENGINE_ONLY = Decision(1.0, fallback=True)
 
 
 class DpPolicy(Policy):
+    """Replays the DP optimum of one cycle in the simulator (it refuses another cycle)."""
+
     name = "dp"
 
     def __init__(

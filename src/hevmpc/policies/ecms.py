@@ -30,6 +30,9 @@ G_PER_KG = 1000.0
 
 
 class EcmsPolicy(Policy):
+    """ECMS (``--strategy ecms``): per step, the split minimising fuel plus the equivalent fuel of
+    the battery's energy change, with a proportional SOC feedback on the equivalence factor."""
+
     name = "ecms"
 
     def __init__(self, vehicle: Vehicle, settings: EcmsSettings | None = None) -> None:

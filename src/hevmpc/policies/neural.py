@@ -40,6 +40,9 @@ _SOC_STEP_SAFETY = 1.5
 
 
 class NeuralPolicy(Policy):
+    """DNN-MPC (``--strategy dnn``): the trained network's first split, through the safety layer;
+    inputs outside the training ranges fall back to the rule."""
+
     name = "dnn"
 
     def __init__(

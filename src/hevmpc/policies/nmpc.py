@@ -148,6 +148,9 @@ class NmpcStep:
 
 
 class NmpcPolicy(Policy):
+    """Nonlinear MPC of the split (``--strategy nmpc``, paper Eq. 4): solve over the preview,
+    apply the first split, keep the plan as warm start and fallback."""
+
     name = "nmpc"
 
     def __init__(

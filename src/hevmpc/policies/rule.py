@@ -29,6 +29,9 @@ _ENGINE_ONLY = Decision(1.0)
 
 
 class RulePolicy(Policy):
+    """The rule-based baseline (``--strategy rule``): electric drive at low speed and torque,
+    engine at its best-BSFC torque scaled by SOC, the motor assisting above it."""
+
     name = "rule"
 
     def __init__(self, vehicle: Vehicle, settings: RuleSettings | None = None) -> None:

@@ -51,6 +51,8 @@ def simulate(
     horizon: int = DEFAULT_HORIZON,
     vehicle: Vehicle | None = None,
 ) -> Trajectory:
+    """Run ``policy`` in closed loop on ``cycle`` from ``soc0`` (default SOC_ref), with a perfect
+    preview of ``horizon`` steps, on ``vehicle`` (default the policy's); the whole trace."""
     vehicle = vehicle or policy.vehicle
     battery = vehicle.params.battery
     soc = battery.soc_reference if soc0 is None else float(soc0)

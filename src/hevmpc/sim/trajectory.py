@@ -120,6 +120,9 @@ def compute_stats_us(compute_us: NDArray[np.float64]) -> dict[str, float]:
 
 @dataclass
 class Trajectory:
+    """One closed-loop run: the trace's columns (``TRACE_COLUMNS``), the vehicle, and what made it.
+    ``summary()`` gives the ``summary.json`` keys; ``save``/``load`` the files; ``to_dataframe``."""
+
     strategy: str
     cycle: str
     columns: dict[str, NDArray[Any]]

@@ -7,28 +7,45 @@ arguments (see ``params.py`` and ``default_vehicle.toml``).
 
 from __future__ import annotations
 
+import functools
 import math
+import sys
 from types import SimpleNamespace
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 _NUMPY = SimpleNamespace(sqrt=np.sqrt, fmax=np.maximum, fmin=np.minimum, if_else=np.where, is_symbolic=False)
-_CASADI = SimpleNamespace(sqrt=ca.sqrt, fmax=ca.fmax, fmin=ca.fmin, if_else=ca.if_else, is_symbolic=True)
 # plain floats: the simulator's per-step path, where NumPy's scalar overhead would dominate
 _MATH = SimpleNamespace(
     sqrt=math.sqrt, fmax=max, fmin=min, if_else=lambda c, a, b: a if c else b, is_symbolic=False
 )
 
 
+@functools.cache
+def _casadi() -> SimpleNamespace:
+    import casadi as ca
+
+    return SimpleNamespace(
+        types=(ca.SX, ca.MX, ca.DM),
+        sqrt=ca.sqrt,
+        fmax=ca.fmax,
+        fmin=ca.fmin,
+        if_else=ca.if_else,
+        is_symbolic=True,
+    )
+
+
 def backend(*args: Any) -> SimpleNamespace:
     """The operations that fit the arguments: CasADi if any is symbolic, math for plain floats,
-    else NumPy."""
+    else NumPy. CasADi is imported only by who builds a symbol (``import hevmpc`` stays light):
+    before that, no argument can be one."""
     if all(type(a) is float for a in args):
         return _MATH
-    if any(isinstance(a, ca.SX | ca.MX | ca.DM) for a in args):
-        return _CASADI
+    if "casadi" in sys.modules:
+        ca = _casadi()
+        if any(isinstance(a, ca.types) for a in args):
+            return ca
     return _NUMPY
 
 
