@@ -20,6 +20,9 @@ from hevmpc.learn.training import Layout, forward, init_params, jacobian
 
 HORIZON = 3
 SMALL = """
+[inputs]
+features = "paper"
+
 [structure]
 initial_hidden = [3, 3, 2]
 growth_step = [2, 2, 1]
@@ -257,3 +260,8 @@ def test_train_policy_selects_the_papers_inputs(tmp_path, small_config_file) -> 
     with pytest.raises(InputError, match="unknown feature 'warp'"):
         train_policy(tmp_path / "ds", tmp_path / "bad", config=named, quick=True)
     assert not (tmp_path / "bad").exists()
+    # the --features option: "all", "paper" or comma-separated names over any config
+    picked = train_policy(
+        tmp_path / "ds", tmp_path / "picked", config=small_config_file, quick=True, features="soc, accel_1"
+    )
+    assert picked["features"] == ["soc", "accel_1"]

@@ -100,30 +100,26 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train
-    overrides = ctx.out_dir / "train_overrides.toml"
-    overrides.write_text(f'[inputs]\nfeatures = "{c.features}"\n')
     policy = train_policy(
         ctx.inputs["collect"] / DATASET_DIR,
         ctx.out_dir / POLICY_DIR,
-        config=overrides,
         quick=c.quick,
         seed=c.seed,
+        features=c.features,
         progress=progress_enabled(ctx.quiet),
     )
     summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
     chosen = policy["hyperparameters"]["chosen_neurons"]
     for seed in ctx.config.ablation.dnn_seeds:
-        fixed = ctx.out_dir / f"train_overrides_seed{seed}.toml"
-        fixed.write_text(
-            f'[inputs]\nfeatures = "{c.features}"\n'
-            f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n"
-        )
+        fixed = ctx.out_dir / f"structure_seed{seed}.toml"
+        fixed.write_text(f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n")
         extra = train_policy(
             ctx.inputs["collect"] / DATASET_DIR,
             ctx.out_dir / f"{POLICY_DIR}_seed{seed}",
             config=fixed,
             quick=c.quick,
             seed=seed,
+            features=c.features,
             progress=progress_enabled(ctx.quiet),
         )
         summary[f"validation_error_seed{seed}"] = extra.get("validation_error")

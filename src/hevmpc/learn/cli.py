@@ -17,6 +17,13 @@ def train_command(
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help="Small budget: few epochs and structures.")] = False,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the split and the weights.")] = None,
+    features: Annotated[
+        str | None,
+        typer.Option(
+            "--features",
+            help="Network inputs: paper (SOC, previewed accelerations), all, or comma-separated names.",
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar, nothing printed.")] = False,
 ) -> None:
@@ -29,6 +36,7 @@ def train_command(
         config=config,
         quick=quick,
         seed=seed,
+        features=features,
         force=force,
         progress=sys.stdout.isatty() and not quiet,
     )

@@ -101,13 +101,15 @@ def train_policy(
     config: TrainConfig | str | Path | None = None,
     quick: bool = False,
     seed: int | None = None,
+    features: str | list[str] | None = None,
     force: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
     """What `hevmpc train` does: dataset folder in, POLICY_DIR out (whole or not at all).
 
     ``config`` is a TrainConfig, a TOML file merged over the defaults, or None (defaults);
-    ``quick`` applies its [quick] budget, ``seed`` replaces its seed. Returns policy.json.
+    ``quick`` applies its [quick] budget, ``seed`` replaces its seed, ``features`` its inputs
+    (``"paper"``, ``"all"``, a list or a comma-separated string of names). Returns policy.json.
     """
     from hevmpc.errors import InputError
     from hevmpc.learn.dataset import load_dataset
@@ -122,6 +124,13 @@ def train_policy(
         if seed < 0:
             raise InputError(f"--seed {seed}: must be non-negative")
         settings = settings.with_seed(seed)
+    if features is not None:
+        chosen: str | list[str] = features
+        if isinstance(features, str) and features not in ("paper", "all"):
+            chosen = [name.strip() for name in features.split(",") if name.strip()]
+        settings = settings.model_copy(
+            update={"inputs": settings.inputs.model_copy(update={"features": chosen})}
+        )
     dataset = load_dataset(data)
     with progress_bar(
         training_budget(settings), label="training", unit="epochs", enabled=progress
