@@ -8,7 +8,7 @@ from hevmpc.errors import InputError
 from hevmpc.policies import make_policy
 from hevmpc.sim.simulator import simulate
 
-CONFORMING = ["rule", "ecms", "nmpc", "dp"]
+CONFORMING = ["rule", "ecms", "aecms", "nmpc", "dp"]
 
 
 def build(name, vehicle, cycle):

@@ -15,6 +15,7 @@ from hevmpc.vehicle.vehicle import Vehicle
 _REGISTRY: dict[str, str] = {
     "rule": "hevmpc.policies.rule:RulePolicy",
     "ecms": "hevmpc.policies.ecms:EcmsPolicy",
+    "aecms": "hevmpc.policies.aecms:AecmsPolicy",
     "nmpc": "hevmpc.policies.nmpc:NmpcPolicy",
     "dnn": "hevmpc.policies.neural:NeuralPolicy",
     "dp": "hevmpc.dp.policy:DpPolicy",
@@ -22,11 +23,12 @@ _REGISTRY: dict[str, str] = {
 
 
 def policy_names() -> list[str]:
+    """The strategies ``make_policy`` knows, in the report's order."""
     return list(_REGISTRY)
 
 
 def make_policy(name: str, vehicle: Vehicle, **options: object) -> Policy:
-    """Build a strategy by name: ``rule``, ``ecms``, ``nmpc`` (``horizon``, ``lambda_file``),
+    """Build a strategy by name: ``rule``, ``ecms``, ``aecms``, ``nmpc`` (``horizon``, ``lambda_file``),
     ``dnn`` (``policy_dir``, ``horizon``) or ``dp`` (``cycle``, ``soc0``)."""
     try:
         target = _REGISTRY[name]

@@ -7,7 +7,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from hevmpc.settings_io import read_settings_text, validate_toml
 
@@ -42,9 +42,39 @@ class EcmsSettings(_Frozen):
     """Which model the strategy minimises on: the component maps or the control-oriented fit."""
 
 
+class AecmsSettings(_Frozen):
+    """Adaptive ECMS: the ECMS minimisation with a clamped PI law on the SOC error."""
+
+    equivalence_factor: float
+    """s0: the factor at SOC_ref with an empty integrator."""
+    soc_feedback_gain: float
+    """kp in s = s0 + kp e + ki * integral of e dt, e = SOC_ref - SOC (per unit SOC)."""
+    soc_integral_gain_per_s: float
+    """ki in 1/(unit SOC x s): the weight of the integrated SOC error I = integral of e dt."""
+    equivalence_factor_min: float
+    """Lower clamp on s; the integrator holds while s sits here and e would push it lower."""
+    equivalence_factor_max: float
+    """Upper clamp on s; the integrator holds while s sits here and e would push it higher."""
+    tuning_drives: tuple[str, ...]
+    """Drives s0, kp and ki were tuned on (tools/tune_aecms.py), never the ones evaluated."""
+    split_grid_points: int
+    """Number of candidate splits on [0, 1] in the per-step minimisation."""
+    model: Literal["maps", "polynomial"]
+    """Which model the strategy minimises on: the component maps or the control-oriented fit."""
+
+    @model_validator(mode="after")
+    def _check(self) -> AecmsSettings:
+        if not self.equivalence_factor_min < self.equivalence_factor_max:
+            raise ValueError("equivalence_factor_min must be below equivalence_factor_max")
+        if self.soc_integral_gain_per_s < 0 or self.soc_feedback_gain < 0:
+            raise ValueError("soc_feedback_gain and soc_integral_gain_per_s must not be negative")
+        return self
+
+
 class StrategySettings(_Frozen):
     rule: RuleSettings
     ecms: EcmsSettings
+    aecms: AecmsSettings
 
 
 @functools.cache

@@ -1,0 +1,370 @@
+"""Tune the adaptive ECMS (``--strategy aecms``) on the default route's trained drives, then
+evaluate it, untouched, on drives and cycles it never saw.
+
+The law (``hevmpc.policies.aecms``): s = clamp(s0 + kp e + ki * integral of e dt, s_min, s_max),
+e = SOC_ref - SOC. What this script does, in order:
+
+1. Clamp range [s_min, s_max]: the range of s over which s changes any decision. ECMS with a
+   constant s is asked for the split at every tenth traction step of the trained drives (run from
+   SOC 0.45, 0.6 and 0.75); s_min is the largest s whose splits all equal those of s = 0, s_max the
+   smallest whose splits all equal those of s = 10 (grid 0.05). Clamping there changes no
+   decision; it only stops the integrator winding up (it holds while s sits at a clamp).
+2. The fuel of each (s0, kp, ki) is judged as SPEC "Fair comparison" ranks strategies: against
+   the DP held to the run's own final SOC. For each trained drive the DP (plant model, hard final
+   SOC) is solved once for final targets 0.53, 0.54, ..., 0.67 from SOC 0.6 and interpolated
+   linearly (the DP fuel is smooth and near-linear in the target; a run ending outside the table
+   is 2 % NEC away, far from charge-sustaining). The objective is the total excess fuel over the
+   trained drives, sum(fuel - dp_fuel(soc_final)): raw fuel alone would reward ending every drive
+   as low as J1711 allows, which is spending the battery, not saving fuel.
+3. Constraints, on every trained drive: from SOC 0.6, J1711 net energy change |NEC| <= 0.5 %
+   (half the standard's 1 %, so unseen drives have room; NEC = 100 C int(Voc dSOC) /
+   (fuel_kg LHV)); from SOC 0.45 and 0.75, the final SOC recovers at least half of the start's
+   distance to SOC_ref.
+4. Search: a coarse grid over s0 x kp x ki, then a compass search (steps halved on failure)
+   from the best feasible point.
+5. ``--evaluate``: the shipped ``[aecms]`` settings on the trained drives (for the record), the
+   untrained built-in drives and udds, hwfet, wltc3, nedc, from SOC 0.6: fuel, final SOC, NEC and
+   the gap to the DP solved exactly at the run's final SOC, beside ECMS (``make_policy("ecms")``)
+   judged the same way. Nothing here feeds back into the values.
+
+The chosen values are written into ``src/hevmpc/policies/default_strategies.toml`` by hand.
+
+    .venv/bin/python tools/tune_aecms.py              # tune (about 5 minutes on one core)
+    .venv/bin/python tools/tune_aecms.py --evaluate   # evaluate the shipped values
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.cycles.registry import resolve_cycle
+from hevmpc.cycles.route import list_builtin_drives
+from hevmpc.cycles.standard import STANDARD_CYCLE_NAMES
+from hevmpc.dp.settings import DpSettings, default_dp_settings, with_overrides
+from hevmpc.dp.solver import solve_dp
+from hevmpc.policies import make_policy
+from hevmpc.policies.aecms import AecmsPolicy
+from hevmpc.policies.base import Decision, Observation
+from hevmpc.policies.ecms import EcmsPolicy
+from hevmpc.policies.settings import AecmsSettings, default_settings
+from hevmpc.sim.simulator import simulate
+from hevmpc.sim.trajectory import Trajectory
+from hevmpc.vehicle.vehicle import Vehicle
+
+SOC_START = 0.6
+RETURN_STARTS = (0.45, 0.75)
+RETURN_SHARE = 0.5
+"""From each return start the final SOC must close at least this share of the gap to SOC_ref."""
+NEC_TUNING_LIMIT_PCT = 0.5
+"""Half of J1711's 1 %: the margin left for drives the tuning never saw."""
+J1711_LIMIT_PCT = 1.0
+DP_TARGETS = np.round(np.arange(0.53, 0.6701, 0.01), 3)
+CLAMP_GRID = np.round(np.arange(0.0, 10.0001, 0.05), 3)
+CLAMP_STEP_STRIDE = 10
+"""Every tenth traction step (some 900) keeps the clamp search to a minute."""
+COARSE_S0 = np.round(np.arange(1.8, 2.601, 0.1), 3)
+COARSE_KP = (2.5, 5.0, 10.0, 20.0, 40.0)
+COARSE_KI = (0.0, 0.003, 0.01, 0.03)
+COMPASS_STEPS = (0.05, 0.5, 0.003)
+"""Initial compass steps: s0 (linear), log2 kp, ki (linear, 1/s)."""
+COMPASS_MIN_S0_STEP = 0.005
+
+
+def trained_drive_names() -> list[str]:
+    return [str(d["name"]) for d in list_builtin_drives() if str(d["name"]).startswith("route-trained-")]
+
+
+def untrained_drive_names() -> list[str]:
+    return [str(d["name"]) for d in list_builtin_drives() if str(d["name"]).startswith("route-untrained-")]
+
+
+def nec_pct(vehicle: Vehicle, trajectory: Trajectory) -> float:
+    """SAE J1711 net energy change of a run, from its summary when it has one."""
+    summary = trajectory.summary()
+    if summary.get("nec_pct") is not None:
+        return float(summary["nec_pct"])
+    grid = np.linspace(trajectory.soc_initial, trajectory.soc_final, 65)
+    energy_j = vehicle.battery.capacity_as * float(np.trapezoid(vehicle.battery.voc(grid), grid))
+    return 100.0 * energy_j / (trajectory.fuel_kg * vehicle.params.engine.lower_heating_value_jpkg)
+
+
+def hard_dp_settings() -> DpSettings:
+    return with_overrides(default_dp_settings(), final_soc_method="hard")
+
+
+# -- 1. clamp range -------------------------------------------------------------------------------
+
+
+class _Recorder(EcmsPolicy):
+    """ECMS that keeps the traction observations it was asked about."""
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        super().__init__(vehicle)
+        self.seen: list[Observation] = []
+
+    def decide(self, obs: Observation) -> Decision:
+        if obs.moving and obs.demand_torque_nm > 0:
+            self.seen.append(obs)
+        return super().decide(obs)
+
+
+def decision_relevant_range(vehicle: Vehicle, drives: Sequence[Cycle]) -> tuple[float, float]:
+    observations: list[Observation] = []
+    for drive, soc0 in itertools.product(drives, (RETURN_STARTS[0], SOC_START, RETURN_STARTS[1])):
+        recorder = _Recorder(vehicle)
+        simulate(drive, recorder, soc0=soc0)
+        observations += recorder.seen[::CLAMP_STEP_STRIDE]
+    base = default_settings().ecms.model_copy(update={"soc_feedback_gain": 0.0})
+    splits = np.array(
+        [
+            [p.decide(o).u for o in observations]
+            for p in (
+                EcmsPolicy(vehicle, base.model_copy(update={"equivalence_factor": float(s)}))
+                for s in CLAMP_GRID
+            )
+        ]
+    )
+    same_as_low = np.all(splits == splits[0], axis=1)
+    same_as_high = np.all(splits == splits[-1], axis=1)
+    print(f"clamp range from {len(observations)} traction steps of {len(drives)} drives x 3 starts")
+    return float(CLAMP_GRID[same_as_low].max()), float(CLAMP_GRID[same_as_high].min())
+
+
+# -- 2. DP fuel at a final SOC --------------------------------------------------------------------
+
+
+class DpFuelTable:
+    """DP fuel (kg) of each drive from SOC 0.6 as a function of the final SOC it is held to."""
+
+    def __init__(self, vehicle: Vehicle, drives: dict[str, Cycle]) -> None:
+        settings = hard_dp_settings()
+        self.fuel_kg = {
+            name: np.array(
+                [
+                    solve_dp(vehicle, cycle, soc0=SOC_START, soc_target=float(t), settings=settings).fuel_kg
+                    for t in DP_TARGETS
+                ]
+            )
+            for name, cycle in drives.items()
+        }
+
+    def __call__(self, name: str, soc_final: float) -> float:
+        if not DP_TARGETS[0] <= soc_final <= DP_TARGETS[-1]:
+            return math.nan
+        return float(np.interp(soc_final, DP_TARGETS, self.fuel_kg[name]))
+
+
+# -- 3. one candidate -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Candidate:
+    s0: float
+    kp: float
+    ki: float
+
+
+@dataclass
+class Score:
+    candidate: Candidate
+    fuel_kg: float
+    excess_kg: float
+    """Sum over the trained drives of fuel - DP fuel at the run's final SOC."""
+    nec_pct: list[float]
+    feasible: bool
+    returns: list[float] | None = None
+    """Per return start and drive: share of the start's distance to SOC_ref closed."""
+
+    @property
+    def total_gap_pct(self) -> float:
+        return 100.0 * self.excess_kg / (self.fuel_kg - self.excess_kg)
+
+
+class Tuner:
+    def __init__(
+        self, vehicle: Vehicle, drives: dict[str, Cycle], base: AecmsSettings, dp: DpFuelTable
+    ) -> None:
+        self.vehicle, self.drives, self.base, self.dp = vehicle, drives, base, dp
+        self.scores: dict[Candidate, Score] = {}
+
+    def settings(self, c: Candidate) -> AecmsSettings:
+        update = {"equivalence_factor": c.s0, "soc_feedback_gain": c.kp, "soc_integral_gain_per_s": c.ki}
+        return self.base.model_copy(update=update)
+
+    def score(self, c: Candidate) -> Score:
+        if c in self.scores:
+            return self.scores[c]
+        policy = AecmsPolicy(self.vehicle, self.settings(c))
+        fuel = excess = 0.0
+        necs = []
+        for name, cycle in self.drives.items():
+            t = simulate(cycle, policy, soc0=SOC_START)
+            fuel += t.fuel_kg
+            excess += t.fuel_kg - self.dp(name, t.soc_final)
+            necs.append(nec_pct(self.vehicle, t))
+        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= NEC_TUNING_LIMIT_PCT
+        score = Score(c, fuel, excess if math.isfinite(excess) else math.inf, necs, feasible)
+        self.scores[c] = score
+        return score
+
+    def returns_toward_reference(self, score: Score) -> bool:
+        """The secondary check, run only on a point that would become the best."""
+        if score.returns is None:
+            policy = AecmsPolicy(self.vehicle, self.settings(score.candidate))
+            soc_ref = self.vehicle.params.battery.soc_reference
+            score.returns = [
+                1.0 - abs(simulate(cycle, policy, soc0=soc0).soc_final - soc_ref) / abs(soc0 - soc_ref)
+                for soc0, cycle in itertools.product(RETURN_STARTS, self.drives.values())
+            ]
+        return min(score.returns) >= RETURN_SHARE
+
+    def better(self, score: Score, best: Score | None) -> bool:
+        if not score.feasible or (best is not None and score.excess_kg >= best.excess_kg):
+            return False
+        return self.returns_toward_reference(score)
+
+    def grid(self, candidates: Iterable[Candidate]) -> Score | None:
+        best = None
+        for c in candidates:
+            s = self.score(c)
+            if self.better(s, best):
+                best = s
+        return best
+
+    def compass(self, start: Score) -> Score:
+        best = start
+        steps = list(COMPASS_STEPS)
+        while steps[0] >= COMPASS_MIN_S0_STEP:
+            c = best.candidate
+            trials = []
+            for sign in (1.0, -1.0):
+                trials.append(Candidate(round(c.s0 + sign * steps[0], 6), c.kp, c.ki))
+                trials.append(Candidate(c.s0, round(c.kp * 2.0 ** (sign * steps[1]), 6), c.ki))
+                trials.append(Candidate(c.s0, c.kp, round(max(c.ki + sign * steps[2], 0.0), 6)))
+            moved = False
+            for t in trials:
+                s = self.score(t)
+                if self.better(s, best):
+                    best, moved = s, True
+            if not moved:
+                steps = [x / 2.0 for x in steps]
+        return best
+
+
+def report(score: Score, names: Sequence[str]) -> None:
+    c = score.candidate
+    print(f"  s0 = {c.s0:.6g}  kp = {c.kp:.6g}  ki = {c.ki:.6g} /s")
+    print(
+        f"  total fuel {score.fuel_kg * 1e3:.2f} g, "
+        f"excess over the equal-final-SOC DP {score.excess_kg * 1e3:.2f} g"
+    )
+    print(
+        f"  gap of the total {score.total_gap_pct:.3f} %, "
+        f"NEC range [{min(score.nec_pct):+.3f}, {max(score.nec_pct):+.3f}] %"
+    )
+    for name, n in zip(names, score.nec_pct, strict=True):
+        print(f"    {name}: NEC {n:+.3f} %")
+    if score.returns is not None:
+        print(f"  return share from 0.45 / 0.75: min {min(score.returns):.3f}")
+
+
+def tune(vehicle: Vehicle) -> None:
+    t0 = time.perf_counter()
+    names = trained_drive_names()
+    drives = {name: resolve_cycle(name) for name in names}
+    print(f"tuning on {', '.join(names)}")
+    s_min, s_max = decision_relevant_range(vehicle, list(drives.values()))
+    print(f"decision-relevant range of s: [{s_min}, {s_max}]  ({time.perf_counter() - t0:.0f} s)")
+    base = default_settings().aecms.model_copy(
+        update={
+            "equivalence_factor_min": s_min,
+            "equivalence_factor_max": s_max,
+            "tuning_drives": tuple(names),
+        }
+    )
+    dp = DpFuelTable(vehicle, drives)
+    print(
+        f"DP table: {len(DP_TARGETS)} final SOCs x {len(drives)} drives  ({time.perf_counter() - t0:.0f} s)"
+    )
+    tuner = Tuner(vehicle, drives, base, dp)
+    coarse = tuner.grid(
+        Candidate(float(s0), kp, ki) for s0, kp, ki in itertools.product(COARSE_S0, COARSE_KP, COARSE_KI)
+    )
+    if coarse is None:
+        sys.exit("no coarse-grid point meets the constraints")
+    print(f"coarse grid: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
+    report(coarse, names)
+    best = tuner.compass(coarse)
+    print(f"after the compass search: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
+    report(best, names)
+    feasible = [s for s in tuner.scores.values() if math.isfinite(s.excess_kg)]
+    lowest_fuel = min(
+        (s for s in feasible if max(abs(n) for n in s.nec_pct) <= J1711_LIMIT_PCT), key=lambda s: s.fuel_kg
+    )
+    print("for comparison, the lowest raw fuel within J1711's 1 % among the points tried (not chosen):")
+    report(lowest_fuel, names)
+
+
+# -- 5. evaluation --------------------------------------------------------------------------------
+
+
+def evaluate(vehicle: Vehicle) -> None:
+    settings = hard_dp_settings()
+    upper = vehicle.params.battery.soc_upper
+    sets = {
+        "trained (tuning set)": trained_drive_names(),
+        "untrained": untrained_drive_names(),
+        "standard": list(STANDARD_CYCLE_NAMES),
+    }
+    print(f"{'cycle':20} {'strategy':8} {'fuel g':>8} {'SOC end':>8} {'NEC %':>7} {'DP g':>8} {'gap %':>7}")
+    for label, names in sets.items():
+        gaps: dict[str, list[float]] = {"aecms": [], "ecms": []}
+        necs: dict[str, list[float]] = {"aecms": [], "ecms": []}
+        fuel: dict[str, float] = {"aecms": 0.0, "ecms": 0.0}
+        for name in names:
+            cycle = resolve_cycle(name)
+            for strategy in ("aecms", "ecms"):
+                t = simulate(cycle, make_policy(strategy, vehicle), soc0=SOC_START)
+                nec = nec_pct(vehicle, t)
+                necs[strategy].append(nec)
+                fuel[strategy] += t.fuel_kg
+                if t.soc_final > upper - 0.01:
+                    print(f"{name:20} {strategy:8} final SOC {t.soc_final:.3f} near soc_upper: DP skipped")
+                    continue
+                dp = solve_dp(vehicle, cycle, soc0=SOC_START, soc_target=t.soc_final, settings=settings)
+                gap = 100.0 * (t.fuel_kg / dp.fuel_kg - 1.0)
+                gaps[strategy].append(gap)
+                print(
+                    f"{name:20} {strategy:8} {t.fuel_kg * 1e3:8.2f} {t.soc_final:8.4f} {nec:+7.3f} "
+                    f"{dp.fuel_kg * 1e3:8.2f} {gap:+7.3f}"
+                )
+        for strategy in ("aecms", "ecms"):
+            print(
+                f"  {label}, {strategy}: mean gap {np.mean(gaps[strategy]):+.3f} % "
+                f"(max {np.max(gaps[strategy]):+.3f}), NEC [{min(necs[strategy]):+.3f}, "
+                f"{max(necs[strategy]):+.3f}] %, fuel {fuel[strategy] * 1e3:.1f} g"
+            )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped [aecms] values")
+    args = parser.parse_args(argv)
+    vehicle = Vehicle.default()
+    if args.evaluate:
+        evaluate(vehicle)
+    else:
+        tune(vehicle)
+
+
+if __name__ == "__main__":
+    main()
