@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
 from hevmpc import __version__
 from hevmpc.errors import InputError
+
+INTERRUPTED_EXIT = 128 + signal.SIGINT
 
 app = typer.Typer(
     add_completion=False,
@@ -227,13 +230,45 @@ def _register_optional_commands() -> None:
 _register_optional_commands()
 
 
+def _fail(message: str, code: int) -> NoReturn:
+    typer.echo(" ".join(message.split()), err=True)
+    sys.exit(code)
+
+
+def _usage_error(exc: typer.TyperException) -> str:
+    """Typer's usage error (its vendored click's ``UsageError``, a ``TyperException``) as one
+    line that names the command."""
+    ctx = getattr(exc, "ctx", None)
+    where = f"{ctx.command_path}: " if ctx is not None else ""
+    return f"error: {where}{exc.format_message()}"
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI; bad input exits 2 with one ``error:`` line, faults exit 1 with a traceback."""
-    try:
-        app(args=argv, standalone_mode=True)
-    except InputError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        sys.exit(2)
+    """Run the CLI; bad input or usage exits 2 with one ``error:`` line, faults exit 1 with a
+    traceback, SIGINT / SIGTERM exit 130 / 143 with one line after the work has cleaned up."""
+    from hevmpc.interrupts import Interrupted, stop_on_signals
+
+    with stop_on_signals():
+        try:
+            # not standalone: typer would print usage errors as a box of several lines
+            code = app(args=argv, prog_name="hevmpc", standalone_mode=False)
+        except InputError as exc:
+            _fail(f"error: {exc}", 2)
+        except Interrupted as exc:
+            word = "interrupted" if exc.signum == signal.SIGINT else "terminated"
+            _fail("; ".join([word, *getattr(exc, "__notes__", ())]), exc.exit_code)
+        except typer.TyperException as exc:
+            # typer's NoArgsIsHelpError (told by name, as typer does): the help, already printed
+            if type(exc).__name__ == "NoArgsIsHelpError":
+                if exc.format_message():
+                    typer.echo(exc.format_message())
+                sys.exit(0)
+            _fail(_usage_error(exc), exc.exit_code)
+        except typer.Abort:
+            _fail("aborted", 1)
+    if code == INTERRUPTED_EXIT:  # typer's answer to a bare KeyboardInterrupt
+        _fail("interrupted", code)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

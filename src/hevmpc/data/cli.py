@@ -78,7 +78,7 @@ def _drives(source: DriveSource, progress: bool):
 def collect_command(
     out: Annotated[Path, typer.Option("--out", help="Dataset folder to create.")],
     config: Annotated[
-        Path | None, typer.Option("--config", help="Collection file (TOML: [drives], [collect]).")
+        Path | None, typer.Option("--config", help="Collection file (TOML, tables drives and collect).")
     ] = None,
     workers: Annotated[int, typer.Option("--workers", help="Local worker processes.")] = 2,
     scheduler: Annotated[
@@ -92,7 +92,8 @@ def collect_command(
     Interrupted, it resumes where it stopped when run again with the same arguments."""
     import shutil
 
-    from hevmpc.data.collect import collect
+    from hevmpc.data.collect import collect, describe_partial
+    from hevmpc.interrupts import Interrupted
     from hevmpc.progress import progress_enabled
 
     if workers < 1:
@@ -104,7 +105,13 @@ def collect_command(
     source, collection = _from_file(config) if config else _default()
     progress = progress_enabled(quiet)
     drives = _drives(source, progress)
-    meta = collect(drives, collection, out, workers=workers, scheduler=scheduler, progress=progress)
+    try:
+        meta = collect(drives, collection, out, workers=workers, scheduler=scheduler, progress=progress)
+    except Interrupted as exc:
+        kept = describe_partial(out)
+        if kept is not None:
+            exc.add_note(kept)
+        raise
     if not quiet:
         typer.echo(
             f"{meta['samples']} samples ({meta['trainable']} trainable) from {len(drives)} drives -> {out}"

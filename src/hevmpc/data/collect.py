@@ -21,8 +21,9 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import as_completed
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
+from hevmpc.interrupts import signals_deferred, worker_pool
 from hevmpc.policies.base import Decision, Observation, Policy
 
 PARTIAL_SUFFIX = ".partial"
@@ -165,11 +167,32 @@ def _part_name(index: int) -> str:
     return f"{PART_PREFIX}{index:05d}.parquet"
 
 
+def partial_dir(out: str | Path) -> Path:
+    """Where the episodes of a collection into ``out`` are kept until all are done."""
+    out = Path(out)
+    return out.with_name(out.name + PARTIAL_SUFFIX)
+
+
+def describe_partial(out: str | Path) -> str | None:
+    """What an unfinished collection into ``out`` has kept for a rerun (None if nothing)."""
+    partial = partial_dir(out)
+    try:
+        total = json.loads((partial / CONFIG_FILE).read_text())["episodes"]
+    except (OSError, ValueError, KeyError):
+        return None
+    done = len(list(partial.glob(f"{PART_PREFIX}*.parquet")))
+    return f"{done} of {total} episodes kept in {partial} (the same command resumes)"
+
+
 def _write_part(folder: Path, index: int, frame: pd.DataFrame) -> None:
     target = folder / _part_name(index)
     tmp = folder / f".{target.name}.tmp-{os.getpid()}"
-    frame.to_parquet(tmp, index=False)
-    os.replace(tmp, target)
+    try:
+        frame.to_parquet(tmp, index=False)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _open_partial(partial: Path, identity: dict[str, Any]) -> None:
@@ -191,12 +214,13 @@ def _open_partial(partial: Path, identity: dict[str, Any]) -> None:
 
 def _local_results(
     todo: list[Episode], config: CollectionConfig, workers: int
-) -> Iterable[tuple[int, pd.DataFrame]]:
+) -> Generator[tuple[int, pd.DataFrame], None, None]:
     if workers <= 1:
         for e in todo:
             yield e.index, run_episode(e, config)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # closed early (an interrupt, a failed episode), the pool ends its workers at once
+    with worker_pool(workers) as pool:
         futures = {pool.submit(run_episode, e, config): e.index for e in todo}
         for future in as_completed(futures):
             yield futures[future], future.result()
@@ -204,7 +228,7 @@ def _local_results(
 
 def _dask_results(
     todo: list[Episode], config: CollectionConfig, address: str
-) -> Iterable[tuple[int, pd.DataFrame]]:
+) -> Generator[tuple[int, pd.DataFrame], None, None]:
     from distributed import Client
     from distributed import as_completed as dask_completed
 
@@ -212,6 +236,7 @@ def _dask_results(
         client = Client(address, timeout="20s")
     except OSError as exc:
         raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
+    futures = []
     try:
         futures = [
             client.submit(run_episode, e, config, key=f"hevmpc-episode-{e.index}", pure=False) for e in todo
@@ -219,6 +244,9 @@ def _dask_results(
         index_of = {f.key: e.index for f, e in zip(futures, todo, strict=True)}
         for future in dask_completed(futures):
             yield index_of[future.key], future.result()
+    except BaseException:
+        client.cancel(futures)  # the cluster stops working for a collection that has stopped
+        raise
     finally:
         client.close()
 
@@ -249,14 +277,16 @@ def collect(
         "drive_hash": [hashlib.sha256(np.asarray(d.speed_mps).tobytes()).hexdigest()[:16] for d in drives],
         "episodes": len(episodes),
     }
-    partial = out.with_name(out.name + PARTIAL_SUFFIX)
+    partial = partial_dir(out)
     _open_partial(partial, identity)
     todo = [e for e in episodes if not (partial / _part_name(e.index)).exists()]
     results = _dask_results(todo, config, scheduler) if scheduler else _local_results(todo, config, workers)
-    for index, frame in progress_iter(results, total=len(todo), label="collect", enabled=progress):
-        _write_part(partial, index, frame)
-        if on_part is not None:
-            on_part(index)
+    # closing: whatever stops the loop ends the workers now, not when the generator is collected
+    with closing(results):
+        for index, frame in progress_iter(results, total=len(todo), label="collect", enabled=progress):
+            _write_part(partial, index, frame)
+            if on_part is not None:
+                on_part(index)
 
     frames = [pd.read_parquet(partial / _part_name(e.index)) for e in episodes]
     samples = pd.concat(frames, ignore_index=True)
@@ -276,7 +306,12 @@ def collect(
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    write_dataset(tmp, samples, meta)
-    os.replace(tmp, out)
+    try:
+        write_dataset(tmp, samples, meta)
+        with signals_deferred():
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     shutil.rmtree(partial, ignore_errors=True)
     return json.loads((out / "dataset.json").read_text())

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,10 +93,13 @@ def run_jobs(jobs: list[EvalJob], *, workers: int, progress: bool) -> list[dict[
         for i in progress_iter(order, total=len(jobs), label="evaluate", enabled=progress):
             results[i] = run_job(jobs[i])
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(run_job, jobs[i]): i for i in order}
-            from concurrent.futures import as_completed
+        from concurrent.futures import as_completed
 
+        from hevmpc.interrupts import worker_pool
+
+        # an interrupt or a failed job ends the workers at once (a plain pool finishes its jobs)
+        with worker_pool(workers) as pool:
+            futures = {pool.submit(run_job, jobs[i]): i for i in order}
             for future in progress_iter(
                 as_completed(futures), total=len(jobs), label="evaluate", enabled=progress
             ):

@@ -4,7 +4,8 @@ A stage is a function that writes into its own folder, ``OUT/stages/NAME``. Its 
 of the part of the study configuration it reads, the keys of the stages it depends on and the
 code version (a hash of the package's source and data files). A stage whose ``stage.json``
 holds the current key is reused; otherwise it runs into a temporary folder that replaces the old
-one only when it succeeded, so a failed stage leaves every earlier result intact.
+one only when it succeeded, so a failed or interrupted stage leaves every earlier result intact
+and no temporary folder (one left by a killed run is removed by the next).
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import functools
 import hashlib
 import json
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,6 +24,7 @@ from typing import Any
 from hevmpc import __version__
 from hevmpc.errors import InputError
 from hevmpc.experiments.config import StudyConfig
+from hevmpc.outputs import TMP_INFIX, remove_stale, replace_dir, temporary_dir
 
 RUN_MARKER = "run.json"
 _CODE_SUFFIXES = (".py", ".toml", ".csv", ".json", ".xml")
@@ -116,7 +117,9 @@ def run_stages(
             continue
         if not quiet:
             log(f"[{i}/{len(stages)}] {stage.name}: {stage.description or 'running'} ...")
-        tmp = Path(tempfile.mkdtemp(prefix=f".{stage.name}.tmp-", dir=out / "stages"))
+        prefix = f".{stage.name}{TMP_INFIX}"
+        remove_stale(out / "stages", prefix)
+        tmp = temporary_dir(out / "stages", prefix)
         t0 = time.perf_counter()
         try:
             ctx = StageContext(
@@ -127,15 +130,13 @@ def run_stages(
                 log=log,
             )
             summary = stage.run(ctx)
+            seconds = time.perf_counter() - t0
+            record = {"key": key, "stage": stage.name, "seconds": seconds, "summary": summary}
+            (tmp / "stage.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+            replace_dir(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        seconds = time.perf_counter() - t0
-        record = {"key": key, "stage": stage.name, "seconds": seconds, "summary": summary}
-        (tmp / "stage.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
         outcomes.append(StageOutcome(stage.name, key, False, seconds, summary))
         if not quiet:
             log(f"[{i}/{len(stages)}] {stage.name}: done in {seconds:.1f} s")
@@ -145,10 +146,12 @@ def run_stages(
 def publish_report(out: Path, stage_index: Path) -> Path:
     """Copy the report stage's folder to ``OUT/report`` (replaced whole); its index.html."""
     target = out / "report"
-    tmp = Path(tempfile.mkdtemp(prefix=".report.tmp-", dir=out))
-    shutil.copytree(stage_index.parent, tmp / "report")
-    if target.exists():
-        shutil.rmtree(target)
-    (tmp / "report").rename(target)
-    tmp.rmdir()
+    prefix = f".report{TMP_INFIX}"
+    remove_stale(out, prefix)
+    tmp = temporary_dir(out, prefix)
+    try:
+        shutil.copytree(stage_index.parent, tmp / "report")
+        replace_dir(tmp / "report", target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return target / stage_index.name

@@ -22,7 +22,8 @@ nonconvex in u like the maps, a Newton-type solver started in the wrong basin ma
 
 A solve is accepted only if the solver reports success, the answer is finite, within its bounds
 (to ``acceptance_tolerance``) and arrived within ``max_solve_time_s``; ``NmpcSolution.status``
-says why not otherwise. ``solve`` never raises on a failed solve.
+says why not otherwise. ``solve`` never raises on a failed solve; an interrupt (Ctrl-C,
+SIGTERM) during a solve is raised, not taken for a failed solve.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from hevmpc.interrupts import reraise_if_interrupted, signals_deferred
 from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS, FloatArray, NmpcProblem, StageData
 from hevmpc.policies.nmpc_settings import SOLVER_NAMES, NmpcSettings, SolverName
 
@@ -323,6 +325,12 @@ class NmpcSolver:
         )
 
     def solve(self, soc0: float, stage: StageData, guess: Guess | None = None) -> NmpcSolution:
+        """The plan from ``soc0`` over ``stage``, from ``guess`` (a cold start if None)."""
+        # CasADi would swallow a Ctrl-C raised inside it: it waits for the end of the solve
+        with signals_deferred():
+            return self._solve(soc0, stage, guess)
+
+    def _solve(self, soc0: float, stage: StageData, guess: Guess | None) -> NmpcSolution:
         s = STRIDE
         lbx = self._lbx.copy()
         ubx = self._ubx.copy()
@@ -382,7 +390,9 @@ class NmpcSolver:
             args["lam_g0"] = lam_g0
         try:
             out = nlpsol.call(args)
-        except RuntimeError:
+        except RuntimeError as exc:
+            # a Ctrl-C during the solve may reach here (hevmpc.interrupts): not a failed solve
+            reraise_if_interrupted(exc)
             elapsed = perf_counter() - t0
             stats = nlpsol.stats()
             status = str(stats.get("return_status", "failed"))
