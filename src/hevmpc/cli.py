@@ -6,7 +6,7 @@ import json
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -70,18 +70,15 @@ def cycles_list(
 @cycles_app.command("export")
 def cycles_export(
     name: Annotated[str, typer.Argument(help="Built-in cycle name.")],
-    out: Annotated[Path, typer.Option("--out", help="CSV file to write.")],
-    force: ForceOption = False,
+    out: Annotated[Path, typer.Option("--out", help="CSV file to write (missing folders are created).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing file.")] = False,
 ) -> None:
     """Write a built-in cycle as a cycle CSV."""
     from hevmpc.cycles.registry import resolve_cycle
+    from hevmpc.outputs import check_output_file, write_text_atomic
 
-    cycle = resolve_cycle(name)
-    if out.exists() and not force:
-        raise InputError(f"{out}: exists (use --force to replace it)")
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(cycle.to_csv_text())
-    tmp.replace(out)
+    check_output_file(out, force=force)
+    write_text_atomic(out, resolve_cycle(name).to_csv_text())
 
 
 @vehicle_app.command("fit")
@@ -228,6 +225,24 @@ def _register_optional_commands() -> None:
 
 
 _register_optional_commands()
+
+
+def _show_flags_plain() -> None:
+    """Help without a value type beside a flag: typer 0.29 prints ``--force <bool>``, as if the
+    flag took a value. Every command's help goes through ``TyperOption.display_type_rich``."""
+    from typer.core import TyperOption
+
+    shown = getattr(TyperOption, "display_type_rich", None)
+    if shown is None:  # another typer: nothing to correct
+        return
+
+    def display_type_rich(self: TyperOption, ctx: Any) -> str | None:
+        return None if self.is_flag else shown(self, ctx)
+
+    TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign,assignment]
+
+
+_show_flags_plain()
 
 
 def _fail(message: str, code: int) -> NoReturn:
