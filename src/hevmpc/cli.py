@@ -29,7 +29,11 @@ app.add_typer(vehicle_app, name="vehicle")
 OutOption = Annotated[Path, typer.Option("--out", help="Output folder (written whole or not at all).")]
 ForceOption = Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")]
 VehicleOption = Annotated[
-    Path | None, typer.Option("--vehicle", help="Vehicle parameter file (TOML); default vehicle if absent.")
+    str | None,
+    typer.Option(
+        "--vehicle",
+        help="Built-in vehicle name (hevmpc vehicle list) or vehicle file (TOML); default: paper.",
+    ),
 ]
 
 
@@ -81,16 +85,24 @@ def cycles_export(
     write_text_atomic(out, resolve_cycle(name).to_csv_text())
 
 
+@vehicle_app.command("list")
+def vehicle_list() -> None:
+    """List the built-in vehicles."""
+    from hevmpc.vehicle.registry import vehicle_names
+
+    for name, about in vehicle_names().items():
+        typer.echo(f"{name:<10} {about}")
+
+
 @vehicle_app.command("fit")
 def vehicle_fit(
     vehicle: VehicleOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
 ) -> None:
     """Fit the control-oriented polynomials (paper Eq. 2) to the maps and report their quality."""
-    from hevmpc.vehicle.params import load_vehicle
-    from hevmpc.vehicle.vehicle import Vehicle
+    from hevmpc.vehicle.registry import resolve_vehicle
 
-    model = Vehicle(load_vehicle(vehicle)).control_model
+    model = resolve_vehicle(vehicle).control_model
     report = model.report()
     if as_json:
         typer.echo(json.dumps(report, indent=2))
@@ -124,7 +136,12 @@ def simulate(
             help="Add dp_eq_fuel_kg and vs_dp_eq_pct: the DP held to this run's own final SOC.",
         ),
     ] = False,
-    force: ForceOption = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Replace an existing output folder; accept a lambda made for another vehicle."
+        ),
+    ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
 ) -> None:
     """Simulate one strategy on one cycle; write trace.csv and summary.json."""
@@ -132,17 +149,28 @@ def simulate(
     from hevmpc.outputs import atomic_output_dir, check_output_dir
     from hevmpc.policies import make_policy
     from hevmpc.sim.simulator import simulate as run
-    from hevmpc.vehicle.params import load_vehicle
-    from hevmpc.vehicle.vehicle import Vehicle
+    from hevmpc.vehicle.registry import resolve_vehicle
 
     check_output_dir(out, force=force)
-    veh = Vehicle(load_vehicle(vehicle)) if vehicle else Vehicle.default()
+    for flag, given, takers in (
+        ("--policy", policy is not None, {"dnn"}),
+        ("--lambda", lambda_file is not None, {"nmpc"}),
+    ):
+        if given and strategy not in takers:
+            raise InputError(
+                f"{flag} does not apply to --strategy {strategy} (only to {', '.join(sorted(takers))})"
+            )
+    if horizon < 1:
+        raise InputError(f"--horizon {horizon}: must be at least 1")
+    veh = resolve_vehicle(vehicle)
     drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
     options: dict[str, object] = {}
     if policy is not None:
         options["policy_dir"] = policy
     if lambda_file is not None:
         options["lambda_file"] = lambda_file
+    if strategy == "nmpc":
+        options["allow_other_vehicle"] = force  # SPEC: --force accepts a lambda made for another vehicle
     if strategy in {"nmpc", "dnn"}:
         options["horizon"] = horizon
     if strategy == "dp":
@@ -263,7 +291,8 @@ def main(argv: list[str] | None = None) -> None:
     traceback, SIGINT / SIGTERM exit 130 / 143 with one line after the work has cleaned up."""
     from hevmpc.interrupts import Interrupted, stop_on_signals
 
-    with stop_on_signals():
+    # argv None: this is the program, about to exit when the command returns
+    with stop_on_signals(restore=argv is not None):
         try:
             # not standalone: typer would print usage errors as a box of several lines
             code = app(args=argv, prog_name="hevmpc", standalone_mode=False)

@@ -63,6 +63,12 @@ def error_line(r):
         (["--cycle", "udds", "--strategy", "magic"], "unknown strategy"),
         (["--cycle", "udds", "--strategy", "rule", "--soc0", "0.95"], "outside the SOC bounds"),
         (["--cycle", "udds", "--strategy", "rule", "--vehicle", "missing.toml"], "cannot read vehicle file"),
+        (
+            ["--cycle", "udds", "--strategy", "ecms", "--policy", "p"],
+            "--policy does not apply to --strategy ecms",
+        ),
+        (["--cycle", "udds", "--strategy", "ecms", "--lambda", "l.json"], "--lambda does not apply"),
+        (["--cycle", "udds", "--strategy", "nmpc", "--horizon", "0"], "--horizon 0: must be at least 1"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, match):
@@ -103,3 +109,29 @@ def test_vehicle_fit_reports_quality():
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert report["quality"]["fuel_rate_gps"]["r2"] > 0.99
+
+
+def test_vehicle_list_and_vehicle_by_name(tmp_path):
+    r = run("vehicle", "list")
+    assert r.returncode == 0 and r.stdout.split()[0] == "paper"
+    out = tmp_path / "r"
+    assert (
+        run(
+            "simulate", "--cycle", "udds", "--strategy", "rule", "--vehicle", "paper", "--out", str(out)
+        ).returncode
+        == 0
+    )
+    line = error_line(
+        run(
+            "simulate",
+            "--cycle",
+            "udds",
+            "--strategy",
+            "rule",
+            "--vehicle",
+            "warp",
+            "--out",
+            str(tmp_path / "w"),
+        )
+    )
+    assert "unknown vehicle 'warp'" in line

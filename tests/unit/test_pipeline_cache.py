@@ -75,3 +75,31 @@ def test_study_file_rejects_unknown_keys(tmp_path):
     path.write_text("[drives]\nroute = 'default'\nn_drive = 3\n")
     with pytest.raises(InputError, match="drives"):
         load_study(path)
+
+
+def _keys(config):
+    from hevmpc.experiments.pipeline import stage_key
+    from hevmpc.experiments.stages import study_stages
+
+    keys: dict[str, str] = {}
+    for stage in study_stages(config):
+        keys[stage.name] = stage_key(stage, config, keys)
+    return keys
+
+
+def test_a_study_of_another_vehicle_is_one_key_away(tmp_path):
+    """``vehicle = FILE`` in a study file: the stages that use the vehicle get new keys (by the
+    vehicle's content, not its file name); the route drives do not depend on it."""
+    import re
+    from importlib import resources
+
+    text = resources.files("hevmpc.vehicle").joinpath("default_vehicle.toml").read_text()
+    same = tmp_path / "same.toml"
+    same.write_text(text)
+    heavier = tmp_path / "heavier.toml"
+    heavier.write_text(re.sub(r"(?m)^mass_kg = ([0-9.]+)", lambda m: f"mass_kg = {1.1 * float(m[1])}", text))
+    default = _keys(load_study())
+    assert _keys(load_study().model_copy(update={"vehicle": str(same)})) == default
+    other = _keys(load_study().model_copy(update={"vehicle": str(heavier)}))
+    assert other["drives"] == default["drives"]
+    assert all(other[name] != default[name] for name in default if name != "drives")

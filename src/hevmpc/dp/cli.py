@@ -22,8 +22,8 @@ def dp_command(
         typer.Option("--soc-final", help="Hold the final SOC at this value (hard), independently of --soc0."),
     ] = None,
     vehicle: Annotated[
-        Path | None,
-        typer.Option("--vehicle", help="Vehicle parameter file (TOML); default vehicle if absent."),
+        str | None,
+        typer.Option("--vehicle", help="Built-in vehicle name (hevmpc vehicle list) or vehicle file (TOML)."),
     ] = None,
     model: Annotated[
         str | None,
@@ -44,8 +44,7 @@ def dp_command(
     from hevmpc.dp.study import run_dp
     from hevmpc.errors import InputError
     from hevmpc.outputs import atomic_output_dir, check_output_dir
-    from hevmpc.vehicle.params import load_vehicle
-    from hevmpc.vehicle.vehicle import Vehicle
+    from hevmpc.vehicle.registry import resolve_vehicle
 
     check_output_dir(out, force=force)
     if soc_final is not None:
@@ -61,7 +60,7 @@ def dp_command(
         split_points=split_points,
         final_soc_method=final_soc,
     )
-    veh = Vehicle(load_vehicle(vehicle)) if vehicle else Vehicle.default()
+    veh = resolve_vehicle(vehicle)
     drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
     run = run_dp(veh, drive, soc0=soc0, soc_target=soc_final, settings=settings)
     with atomic_output_dir(out, force=force) as tmp:

@@ -106,6 +106,8 @@ class QuickConfig(_Section):
 
 
 class StudyConfig(_Section):
+    vehicle: str = "paper"
+    """Built-in vehicle name (``hevmpc vehicle list``) or vehicle file: every stage's vehicle."""
     drives: DrivesConfig
     dp: DpConfig
     nmpc: NmpcConfig

@@ -16,7 +16,6 @@ from typing import Any
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.policies import make_policy
 from hevmpc.sim.simulator import simulate
-from hevmpc.vehicle.vehicle import Vehicle
 
 
 @dataclass(frozen=True)
@@ -30,6 +29,8 @@ class EvalJob:
     lambda_file: str | None
     policy_dir: str | None
     trace_dir: str
+    vehicle: str = "paper"
+    """Built-in vehicle name or vehicle file (resolved in the worker)."""
     variant: str = ""
     """Empty for the study's own run of the strategy; else the ablation it belongs to (``N=1``,
     ``polynomial``, ``paper lambda``, ``seed 12``)."""
@@ -59,7 +60,9 @@ def policy_options(job: EvalJob) -> dict[str, object]:
 
 
 def run_job(job: EvalJob) -> dict[str, Any]:
-    vehicle = Vehicle.default()
+    from hevmpc.vehicle.registry import resolve_vehicle
+
+    vehicle = resolve_vehicle(job.vehicle)
     policy = make_policy(job.strategy, vehicle, **policy_options(job))
     trajectory = simulate(job.cycle, policy, soc0=job.soc0, horizon=job.horizon)
     summary = trajectory.summary()

@@ -10,8 +10,23 @@ from typing import Any
 from hevmpc.experiments.config import StudyConfig
 from hevmpc.experiments.pipeline import Stage, StageContext, code_version
 from hevmpc.progress import progress_enabled
+from hevmpc.vehicle.vehicle import Vehicle
 
 DRIVES_DIR = "drives"
+
+
+def study_vehicle(config: StudyConfig) -> Vehicle:
+    """The study's vehicle (``vehicle`` key: a built-in name or a file)."""
+    from hevmpc.vehicle.registry import resolve_vehicle
+
+    return resolve_vehicle(config.vehicle)
+
+
+def _vehicle_key(config: StudyConfig) -> str:
+    """What a stage's key needs of the vehicle: its content, not its file name."""
+    return study_vehicle(config).content_hash
+
+
 AVERAGE_CSV = "average_trained.csv"
 POLICY_DIR = "policy"
 DATASET_DIR = "dataset"
@@ -46,7 +61,6 @@ def _dp(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.cycles.route import DriveSet
     from hevmpc.dp.settings import default_dp_settings, with_overrides
     from hevmpc.dp.study import costate_lambda, dp_study
-    from hevmpc.vehicle.vehicle import Vehicle
 
     cycle = Cycle.from_csv(ctx.inputs["drives"] / AVERAGE_CSV, name="route-average")
     c = ctx.config.dp
@@ -57,10 +71,10 @@ def _dp(ctx: StageContext) -> dict[str, Any]:
         lambda_form=c.lambda_form,
         lambda_method="average_drive",
     )
-    summary = dp_study(cycle, ctx.out_dir, settings=settings)
+    summary = dp_study(cycle, ctx.out_dir, vehicle=study_vehicle(ctx.config), settings=settings)
     if c.lambda_method == "costate":
         trained = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR).trained
-        factor, table = costate_lambda(Vehicle.default(), trained, settings=settings)
+        factor, table = costate_lambda(study_vehicle(ctx.config), trained, settings=settings)
         factor.to_json(ctx.out_dir / "lambda.json")
         (ctx.out_dir / "costates.json").write_text(json.dumps(table, indent=2) + "\n")
         summary["lambda"] = {
@@ -170,6 +184,7 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
                 "lambda_file": lambda_file,
                 "policy_dir": policy_dir,
                 "trace_dir": str(traces),
+                "vehicle": ctx.config.vehicle,
                 "variant": variant,
                 "dp_grid": dp_grid,
                 **overrides,
@@ -196,6 +211,7 @@ def _pil(ctx: StageContext) -> dict[str, Any]:
         target=c.target,
         policy_dir=ctx.inputs["train"] / POLICY_DIR if "train" in ctx.inputs else None,
         count_steps=c.count_steps,
+        vehicle=study_vehicle(ctx.config),
         output_dir=ctx.out_dir,
         progress=progress_enabled(ctx.quiet),
     )
@@ -216,9 +232,8 @@ def _fronts(ctx: StageContext, results: list[dict[str, Any]]) -> dict[str, tuple
     from hevmpc.cycles.route import DriveSet
     from hevmpc.dp.reference import dp_references
     from hevmpc.dp.settings import default_dp_settings, with_overrides
-    from hevmpc.vehicle.vehicle import Vehicle
 
-    vehicle = Vehicle.default()
+    vehicle = study_vehicle(ctx.config)
     battery = vehicle.params.battery
     grid = with_overrides(
         default_dp_settings(), soc_points=ctx.config.dp.soc_points, split_points=ctx.config.dp.split_points
@@ -279,6 +294,7 @@ def _report(ctx: StageContext) -> dict[str, Any]:
         pil=pil,
         run_info=info,
         fronts=_fronts(ctx, results),
+        vehicle=study_vehicle(ctx.config),
         quick=ctx.config.budget == "quick",
     )
     return {"index": str(index.relative_to(ctx.out_dir))}
@@ -294,7 +310,7 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             Stage(
                 "dp",
                 ("drives",),
-                lambda c: c.dp.model_dump(),
+                lambda c: {**c.dp.model_dump(), "vehicle": _vehicle_key(c)},
                 _dp,
                 "DP on the average trained drive, lambda fit",
             )
@@ -305,7 +321,11 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             Stage(
                 "collect",
                 ("drives", "dp"),
-                lambda c: {**c.collect.model_dump(exclude={"workers"}), "horizon": c.nmpc.horizon},
+                lambda c: {
+                    **c.collect.model_dump(exclude={"workers"}),
+                    "horizon": c.nmpc.horizon,
+                    "vehicle": _vehicle_key(c),
+                },
                 _collect,
                 "NMPC data collection",
             )
@@ -328,6 +348,7 @@ def study_stages(config: StudyConfig) -> list[Stage]:
                 **c.evaluate.model_dump(),
                 "horizon": c.nmpc.horizon,
                 "ablation": c.ablation.model_dump(),
+                "vehicle": _vehicle_key(c),
             },
             _evaluate,
             "every strategy on every drive",
@@ -340,7 +361,11 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             Stage(
                 "pil",
                 pil_inputs,
-                lambda c: {**c.pil.model_dump(), "strategies": c.evaluate.strategies},
+                lambda c: {
+                    **c.pil.model_dump(),
+                    "strategies": c.evaluate.strategies,
+                    "vehicle": _vehicle_key(c),
+                },
                 _pil,
                 f"processor-in-the-loop on {config.pil.target}",
             )
@@ -352,6 +377,7 @@ def study_stages(config: StudyConfig) -> list[Stage]:
             tuple(report_inputs),
             lambda c: {
                 "budget": c.budget,
+                "vehicle": _vehicle_key(c),
                 "soc0": c.evaluate.soc0,
                 "grid": [c.dp.soc_points, c.dp.split_points],
             },

@@ -393,13 +393,14 @@ def build_report(
     run_info: dict[str, Any] | None = None,
     fronts: dict[str, tuple[str, np.ndarray, np.ndarray]] | None = None,
     quick: bool = False,
+    vehicle: Vehicle | None = None,
 ) -> Path:
     """Write ``index.html`` and ``report.md`` (and the PNGs) into ``report_dir``. ``fronts`` maps
     a drive set to (drive, final SOCs, DP fuel kg at each) for the fuel-against-final-SOC figure."""
     report_dir.mkdir(parents=True, exist_ok=True)
     all_results = results
     results = main_runs(results)
-    vehicle = Vehicle.default()
+    vehicle = vehicle or Vehicle.default()
     pngs: list[Path] = []
     for source in extra_figures or []:
         if source.exists():
