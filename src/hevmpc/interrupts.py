@@ -99,12 +99,14 @@ def signals_deferred() -> _Deferred:
 
 
 @contextmanager
-def stop_on_signals() -> Iterator[None]:
+def stop_on_signals(*, restore: bool = True) -> Iterator[None]:
     """While inside, SIGINT and SIGTERM raise ``Interrupted`` in the main thread.
 
-    A signal ignored on entry stays ignored (a background job of a script, ``nohup``). The
-    previous handlers come back on leaving. Outside the main thread (where Python cannot set
-    handlers) this does nothing."""
+    A signal ignored on entry stays ignored (a background job of a script, ``nohup``). On
+    leaving, the previous handlers come back, or with ``restore=False`` (a program whose work is
+    over and which is about to exit) the signals' default action: a late signal ends the process
+    at once and quietly, rather than as a ``KeyboardInterrupt`` in the interpreter's shutdown.
+    Outside the main thread (where Python cannot set handlers) this does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -114,7 +116,7 @@ def stop_on_signals() -> Iterator[None]:
         yield
     finally:
         for s, handler in previous.items():
-            signal.signal(s, handler)
+            signal.signal(s, handler if restore else signal.SIG_DFL)
         _received.clear()
 
 
