@@ -10,6 +10,10 @@ beside the output; a rerun after any interruption (even ``kill -9``) skips the p
 and ends with the same dataset as an uninterrupted run. Only when all parts exist is the dataset
 assembled (``samples.parquet`` + ``dataset.json``) and moved into place.
 
+Interrupted (Ctrl-C, SIGTERM), the collection ends its workers at once (they leave the signal to
+the parent: ``hevmpc.interrupts.worker_pool``) or cancels its work on the cluster, and keeps the
+parts written so far.
+
 Parallel: local worker processes, or a Dask distributed cluster (``scheduler`` address). Episodes
 are deterministic (the NMPC has no randomness); the seed's ``SeedSequence`` only draws the extra
 initial SOCs needed to reach ``min_samples``, so either backend gives the same samples.
@@ -34,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
-from hevmpc.interrupts import signals_deferred, worker_pool
+from hevmpc.interrupts import worker_pool
 from hevmpc.policies.base import Decision, Observation, Policy
 
 PARTIAL_SUFFIX = ".partial"
@@ -308,8 +312,7 @@ def collect(
         shutil.rmtree(tmp)
     try:
         write_dataset(tmp, samples, meta)
-        with signals_deferred():
-            os.replace(tmp, out)
+        os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
