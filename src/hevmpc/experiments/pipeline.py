@@ -27,7 +27,7 @@ from hevmpc.experiments.config import StudyConfig
 from hevmpc.outputs import TMP_INFIX, remove_stale, replace_dir, temporary_dir
 
 RUN_MARKER = "run.json"
-_CODE_SUFFIXES = (".py", ".toml", ".csv", ".json", ".xml")
+_CODE_SUFFIXES = (".py", ".toml", ".csv", ".json", ".xml", ".c", ".h")
 
 
 @functools.cache

@@ -63,12 +63,12 @@ def controller(
     name: str, vehicle: Vehicle, policy_dir: Path | None = None, nmpc_settings: NmpcSettings | None = None
 ) -> Controller:
     if name == "rule":
-        layout = Layout(DEFAULT_HORIZON, 0)
+        rule = c_rule.python_rule(vehicle)
         return _assemble(
             name,
-            c_rule.rule_controller_files(vehicle),
-            layout,
-            c_rule.python_rule(vehicle),
+            c_rule.rule_controller_files(rule),
+            Layout(DEFAULT_HORIZON, 0),
+            rule,
             EXACT_TOLERANCE,
             {"python_policy": "hevmpc.policies.rule.RulePolicy (default_strategies.toml)"},
         )

@@ -51,6 +51,8 @@ from hevmpc.pil.toolchain import (
 )
 
 QEMU_COUNT_OPTIONS = ("-d", "nochain,in_asm,exec")
+COUNTER_FLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror")
+"""``pil_count``'s build on the host."""
 SINGLESTEP = "-singlestep"
 METHOD = (
     "qemu-arm -d nochain,in_asm,exec: one log line per executed translation block, each block's "
@@ -107,7 +109,7 @@ def build_counter(directory: Path) -> Path:
     source = directory / COUNTER_SOURCE
     source.write_text(COUNTER_TEXT)
     binary = directory / "pil_count"
-    command = [host_compiler(), "-std=c99", "-O2", "-o", str(binary), str(source)]
+    command = [host_compiler(), *COUNTER_FLAGS, "-o", str(binary), str(source)]
     done = subprocess.run(command, capture_output=True, text=True, check=False, timeout=120)
     if done.returncode != 0:
         raise BuildError(f"failed ({' '.join(command)}):\n{done.stderr}")

@@ -1,4 +1,4 @@
-"""A processor-in-the-loop run: build, run in the loop, compare, count, report (``pil.json``).
+"""A processor-in-the-loop run: build, run in the loop, count; the results in a ``PilReport``.
 
 Per strategy:
 
@@ -7,9 +7,7 @@ Per strategy:
 2. Run the closed loop (``hevmpc.sim.simulate``) with a ``PilPolicy``: the target process decides
    and drives the plant; the host build and the Python policy see the same observations.
 3. On an emulated target, replay a few of the steps under instruction logging (``counting``).
-4. Summarise: per-step time on the target (emulated: QEMU's wall time on this machine, not a
-   real Cortex-A9's), instructions (exact) and an estimate in ms for a 1.5 GHz Cortex-A9 at an
-   assumed IPC, and whether the decisions equal the host build's and the Python policy's.
+4. Summarise (``report``): time, instructions and agreement per strategy, ``pil.json``.
 
 A controller that crashes or stalls on the target (or the host) is reported as such, with its
 output, and the run goes on with the next strategy.
@@ -17,262 +15,44 @@ output, and the run goes on with the next strategy.
 
 from __future__ import annotations
 
-import csv
-import json
-import math
 import os
 import tempfile
-from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.pil.c_harness import FAULT_VARIABLE
 from hevmpc.pil.controllers import STRATEGIES, Controller, controller
-from hevmpc.pil.counting import METHOD, Counts, build_counter, count_instructions, select_steps
+from hevmpc.pil.counting import build_counter, count_instructions, select_steps
 from hevmpc.pil.policy import PilPolicy, PolicyShadow, ProcessShadow, Shadow
 from hevmpc.pil.process import ControllerFault, ControllerProcess
-from hevmpc.pil.protocol import REASONS, SOURCES, FloatArray
-from hevmpc.pil.toolchain import Toolchain, build, toolchain
+from hevmpc.pil.report import PilReport, StrategyResult
+from hevmpc.pil.toolchain import Build, Toolchain, build, toolchain
 from hevmpc.policies.nmpc_settings import NmpcSettings
 from hevmpc.progress import progress_iter
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.vehicle import Vehicle
 
-PIL_JSON = "pil.json"
+__all__ = [
+    "DEFAULT_COUNT_STEPS",
+    "DEFAULT_TIMEOUT_S",
+    "parse_strategies",
+    "run_pil",
+    "select_steps",
+    "truncate",
+]
+
 DEFAULT_TIMEOUT_S = 20.0
 """Per reply of a controller process (QEMU runs the NMPC at a few ms a step)."""
 COUNT_TIMEOUT_FACTOR = 60.0
 """A step under instruction logging runs about that much slower."""
 DEFAULT_COUNT_STEPS = 50
-CLOCK_HZ = 1.5e9
-"""The paper's MicroAutoBox III: ARM Cortex-A9 at 1.5 GHz."""
-ASSUMED_IPC = 1.0
-"""Instructions per cycle assumed for the millisecond estimate (an assumption, not a measurement)."""
-TIMING_NOTE = {
-    "cortex-a9": (
-        "emulated: wall time inside the controller process around the controller call "
-        "(clock_gettime CLOCK_MONOTONIC) while qemu-arm -cpu cortex-a9 emulates it on this host; "
-        "not the speed of a real Cortex-A9"
-    ),
-    "host": (
-        "native: wall time inside the host build around the controller call (clock_gettime CLOCK_MONOTONIC)"
-    ),
-}
-
-
-def _stats(values: FloatArray, prefix: str, median: bool = False) -> dict[str, float]:
-    if values.size == 0:
-        return {}
-    out = {
-        f"{prefix}_min": float(np.min(values)),
-        f"{prefix}_mean": float(np.mean(values)),
-        f"{prefix}_max": float(np.max(values)),
-    }
-    if median:
-        out[f"{prefix}_median"] = float(np.median(values))
-    return out
-
-
-def _max_difference(a: FloatArray, b: FloatArray) -> float | None:
-    """Largest |a - b|, NaN equal to NaN; None if ``b`` covers fewer steps."""
-    if b.size != a.size or a.size == 0:
-        return None
-    both_nan = np.isnan(a) & np.isnan(b)
-    diff = np.where(both_nan, 0.0, np.abs(a - b))
-    return float(np.max(np.where(np.isnan(diff), np.inf, diff)))
-
-
-@dataclass
-class StrategyResult:
-    """The PIL run of one strategy: per-step records and the verdicts."""
-
-    name: str
-    target: str
-    status: str
-    """``ok``, ``crashed``, ``stalled`` or ``protocol``."""
-    tolerance: float
-    describe: dict[str, object]
-    policy: PilPolicy | None = None
-    message: str = ""
-    output: str = ""
-    counts: Counts | None = None
-    count_error: str = ""
-    has_host_shadow: bool = False
-
-    @property
-    def steps(self) -> int:
-        return len(self.policy.records) if self.policy else 0
-
-    def u(self) -> FloatArray:
-        return self.policy.u() if self.policy else np.empty(0)
-
-    def host_u(self) -> FloatArray:
-        if not self.policy:
-            return np.empty(0)
-        return self.policy.shadow_u("host") if self.has_host_shadow else self.u()
-
-    def python_u(self) -> FloatArray:
-        return self.policy.shadow_u("python") if self.policy else np.empty(0)
-
-    def host_difference(self) -> float | None:
-        return _max_difference(self.u(), self.host_u())
-
-    def python_difference(self) -> float | None:
-        return _max_difference(self.u(), self.python_u())
-
-    def matches_host(self) -> bool:
-        d = self.host_difference()
-        return self.status == "ok" and d is not None and d <= self.tolerance
-
-    def matches_python(self) -> bool:
-        d = self.python_difference()
-        return self.status == "ok" and d is not None and d <= self.tolerance
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"status": self.status, "steps": self.steps}
-        if self.message:
-            out["message"] = self.message
-        if self.output:
-            out["output"] = self.output
-        records = self.policy.records if self.policy else []
-        out |= _stats(np.array([r.reply.elapsed_us for r in records]), "us", median=True)
-        if self.counts is not None:
-            c = self.counts
-            out |= _stats(c.total, "instructions")
-            out["instructions_steps"] = len(c.steps)
-            out["instructions_counted_steps"] = c.steps
-            out["instructions_own_mean"] = float(np.mean(c.own)) if c.own.size else None
-            out["instructions_library_mean"] = float(np.mean(c.total - c.own)) if c.own.size else None
-            out["instructions_replay_identical"] = c.replay_identical
-            out["instructions_address_ranges"] = c.ranges.describe()
-            scale = 1e3 / (ASSUMED_IPC * CLOCK_HZ)
-            out["estimate_ms_cortex_a9_1p5ghz"] = {
-                "min": float(np.min(c.total)) * scale,
-                "mean": float(np.mean(c.total)) * scale,
-                "max": float(np.max(c.total)) * scale,
-                "assumption": f"estimate: instructions / ({ASSUMED_IPC:g} instruction per cycle x 1.5 GHz)",
-            }
-        elif self.count_error:
-            out["instructions_error"] = self.count_error
-        if self.has_host_shadow and self.policy:
-            out |= _stats(self.policy.shadow_us("host"), "host_us", median=True)
-        out["matches_host"] = self.matches_host()
-        out["max_abs_difference_host"] = self.host_difference()
-        out["matches_python"] = self.matches_python()
-        out["max_abs_difference_python"] = self.python_difference()
-        out["tolerance"] = self.tolerance
-        if records:
-            names = SOURCES[self.name]
-            sources = Counter(names[r.reply.source] for r in records)
-            out["fallbacks"] = int(sum(r.reply.fallback for r in records))
-            out["decided_by"] = dict(sorted(sources.items()))
-            if self.name == "nmpc":
-                reasons = Counter(REASONS[r.reply.reason] for r in records if r.reply.fallback)
-                out["fallback_reasons"] = dict(sorted(reasons.items()))
-                iterations = np.array(
-                    [r.reply.iterations for r in records if names[r.reply.source] == "nmpc"]
-                )
-                out |= _stats(iterations.astype(float), "sqp_iterations")
-        out["controller"] = self.describe
-        return out
-
-    def trace_rows(self) -> list[dict[str, object]]:
-        if not self.policy:
-            return []
-        counted = {}
-        if self.counts is not None:
-            counted = {
-                k: (t, o)
-                for k, t, o in zip(self.counts.steps, self.counts.total, self.counts.own, strict=True)
-            }
-        host = self.policy.shadow_u("host") if self.has_host_shadow else None
-        python = self.python_u()
-        rows = []
-        for k, r in enumerate(self.policy.records):
-            total, own = counted.get(k, (math.nan, math.nan))
-            rows.append(
-                {
-                    "step": k,
-                    "u_target": r.reply.u,
-                    "u_host": host[k] if host is not None and k < host.size else r.reply.u,
-                    "u_python": python[k] if k < python.size else math.nan,
-                    "us_target": r.reply.elapsed_us,
-                    "us_host": r.shadows["host"][1] if "host" in r.shadows else r.reply.elapsed_us,
-                    "fallback": int(r.reply.fallback),
-                    "source": SOURCES[self.name][r.reply.source],
-                    "reason": REASONS[r.reply.reason] if self.name == "nmpc" else "",
-                    "iterations": r.reply.iterations,
-                    "instructions": total,
-                    "instructions_own": own,
-                }
-            )
-        return rows
-
-
-@dataclass
-class PilReport:
-    target: str
-    cycle: str
-    steps: int
-    toolchains: dict[str, Any]
-    strategies: dict[str, StrategyResult] = field(default_factory=dict)
-    count_steps: int = 0
-
-    @property
-    def matches_host(self) -> bool:
-        return bool(self.strategies) and all(s.matches_host() for s in self.strategies.values())
-
-    @property
-    def matches_python(self) -> bool:
-        return bool(self.strategies) and all(s.matches_python() for s in self.strategies.values())
-
-    def to_json(self) -> dict[str, Any]:
-        emulated = self.target != "host"
-        return {
-            "target": self.target,
-            "cycle": self.cycle,
-            "steps": self.steps,
-            "matches_host": self.matches_host,
-            "matches_python": self.matches_python,
-            "strategies": {name: s.summary() for name, s in self.strategies.items()},
-            "emulated": emulated,
-            "timing": TIMING_NOTE[self.target],
-            "instructions": METHOD if emulated else "not counted on the host",
-            "count_steps": self.count_steps if emulated else 0,
-            "matches_host_means": (
-                "the target's decision equals the host build's on every step, to the tolerance"
-                if emulated
-                else "the target is the host build"
-            ),
-            "matches_python_means": (
-                "the target's decision equals the Python policy's on every step, to the tolerance"
-            ),
-            "toolchains": self.toolchains,
-        }
-
-    def save(self, directory: Path) -> None:
-        (directory / PIL_JSON).write_text(json.dumps(self.to_json(), indent=2) + "\n")
-        for name, result in self.strategies.items():
-            rows = result.trace_rows()
-            if not rows:
-                continue
-            with open(directory / f"trace_{name}.csv", "w", newline="") as handle:
-                writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-                writer.writeheader()
-                for row in rows:
-                    writer.writerow(
-                        {k: format(v, ".17g") if isinstance(v, float) else v for k, v in row.items()}
-                    )
 
 
 def parse_strategies(text: str | Sequence[str]) -> list[str]:
+    """The strategies of a comma-separated list (or a sequence), each known and once."""
     names = [s.strip() for s in (text.split(",") if isinstance(text, str) else text) if s.strip()]
     if not names:
         raise InputError("--strategies: none given (choose from rule, dnn, nmpc)")
@@ -372,20 +152,45 @@ def _run_strategy(
     for name, text in ctrl.files.items():
         (source_dir / name).write_text(text)
     logs = out / "logs"
-    chains = list({chain.target: chain, host.target: host}.values())
-    # the target's and the host's build at once (the compilers are separate processes)
-    with ThreadPoolExecutor(max_workers=len(chains)) as pool:
-        futures = [
-            pool.submit(build, c, ctrl.files, work / c.target, ctrl.harness_sources, ctrl.controller_sources)
-            for c in chains
-        ]
-        builds = {c.target: f.result() for c, f in zip(chains, futures, strict=True)}
-    for target_name, b in builds.items():
-        (logs / f"build-{ctrl.name}-{target_name}.log").write_text(b.log)
+    builds = _build(ctrl, [chain, host], work, logs)
     separate_host = chain.target != host.target
     result = StrategyResult(
         ctrl.name, chain.target, "ok", ctrl.tolerance, ctrl.describe, has_host_shadow=separate_host
     )
+    _closed_loop(result, ctrl, cycle, vehicle, chain, builds, work, logs, timeout_s)
+    if result.status == "ok" and counter is not None and result.policy is not None:
+        _count(result, ctrl, chain, builds[chain.target], counter, count_steps, work, logs, timeout_s)
+    return result
+
+
+def _build(ctrl: Controller, chains: Sequence[Toolchain], work: Path, logs: Path) -> dict[str, Build]:
+    """The controller built by each distinct toolchain, at once (the compilers are separate
+    processes); each build's log into ``logs``."""
+    distinct = list({c.target: c for c in chains}.values())
+    with ThreadPoolExecutor(max_workers=len(distinct)) as pool:
+        futures = [
+            pool.submit(build, c, ctrl.files, work / c.target, ctrl.harness_sources, ctrl.controller_sources)
+            for c in distinct
+        ]
+        builds = {c.target: f.result() for c, f in zip(distinct, futures, strict=True)}
+    for target_name, b in builds.items():
+        (logs / f"build-{ctrl.name}-{target_name}.log").write_text(b.log)
+    return builds
+
+
+def _closed_loop(
+    result: StrategyResult,
+    ctrl: Controller,
+    cycle: Cycle,
+    vehicle: Vehicle,
+    chain: Toolchain,
+    builds: dict[str, Build],
+    work: Path,
+    logs: Path,
+    timeout_s: float,
+) -> None:
+    """The cycle driven by the target process, the host build and the Python policy shadowing it;
+    a fault of either process ends the loop and is recorded in ``result``."""
     processes: list[ControllerProcess] = []
     try:
         target_process = ControllerProcess(
@@ -399,9 +204,9 @@ def _run_strategy(
         )
         processes.append(target_process)
         shadows: dict[str, Shadow] = {}
-        if separate_host:
+        if result.has_host_shadow:
             host_process = ControllerProcess(
-                [str(builds[host.target].binary)],
+                [str(builds["host"].binary)],
                 ctrl.layout,
                 stderr_path=logs / f"{ctrl.name}-host.stderr",
                 cwd=work,
@@ -419,25 +224,38 @@ def _run_strategy(
     finally:
         for process in processes:
             process.close()
-    if result.status == "ok" and counter is not None and result.policy is not None:
-        records = result.policy.records
-        steps = select_steps(len(records), count_steps)
-        try:
-            result.counts = count_instructions(
-                chain,
-                builds[chain.target].binary,
-                ctrl.layout,
-                counter,
-                steps,
-                [r.observation for r in records],
-                [r.state_before for r in records],
-                [r.reply.u for r in records],
-                cwd=work,
-                log_dir=logs,
-                timeout_s=timeout_s * COUNT_TIMEOUT_FACTOR,
-                env=_environment(with_fault=False),
-                label=f"{ctrl.name}-{chain.target}-count",
-            )
-        except ControllerFault as fault:
-            result.count_error = f"{fault.kind}: {fault.message}"
-    return result
+
+
+def _count(
+    result: StrategyResult,
+    ctrl: Controller,
+    chain: Toolchain,
+    target_build: Build,
+    counter: Path,
+    count_steps: int,
+    work: Path,
+    logs: Path,
+    timeout_s: float,
+) -> None:
+    """Instructions of ``count_steps`` steps of the loop, replayed on the target under logging."""
+    assert result.policy is not None
+    records = result.policy.records
+    steps = select_steps(len(records), count_steps)
+    try:
+        result.counts = count_instructions(
+            chain,
+            target_build.binary,
+            ctrl.layout,
+            counter,
+            steps,
+            [r.observation for r in records],
+            [r.state_before for r in records],
+            [r.reply.u for r in records],
+            cwd=work,
+            log_dir=logs,
+            timeout_s=timeout_s * COUNT_TIMEOUT_FACTOR,
+            env=_environment(with_fault=False),
+            label=f"{ctrl.name}-{chain.target}-count",
+        )
+    except ControllerFault as fault:
+        result.count_error = f"{fault.kind}: {fault.message}"

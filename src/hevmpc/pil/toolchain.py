@@ -33,9 +33,10 @@ COMMON_FLAGS = (
     "-fno-reorder-blocks-and-partition",
     "-Wall",
     "-Wextra",
-    "-Wno-unused-parameter",
+    "-Werror",
 )
-"""``-Wno-unused-parameter``: CasADi's generated functions take arguments they do not use."""
+"""Every warning is an error: the static C (``c/``) and the generated headers compile clean on
+both toolchains (CasADi's solver file carries the one exception, for its unused parameters)."""
 CORTEX_A9_FLAGS = ("-mcpu=cortex-a9", "-mfpu=neon", "-mfloat-abi=hard")
 ARM_PREFIX = "arm-linux-gnueabihf-"
 QEMU_ARM = "qemu-arm"

@@ -20,6 +20,7 @@ the network, as the rule does.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +35,31 @@ from hevmpc.vehicle.vehicle import Vehicle
 _ENGINE_ONLY = Decision(1.0)
 DEFAULT_OOD_MARGIN = 0.1
 _BISECTION_STEPS = 50
+_BISECTION_GAP = 1e-12
 _SOC_GRID_POINTS = 201
 _SOC_STEP_SAFETY = 1.5
 """Factor on the largest one-step SOC change at the power limit, for the interior fast path."""
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """The numbers of the safety layer (module docstring, step 4), as ``safe_split`` uses them."""
+
+    battery_power_coefficients: tuple[float, ...]
+    """b0..b5 of the battery power Pb(Tm, wm) = b0 + b1 Tm + b2 wm + b3 Tm^2 + b4 Tm wm + b5 wm^2
+    in W (paper Eq. 2b, the control-oriented model)."""
+    power_limit_w: float
+    """|Pb| above it is inadmissible."""
+    soc_lower: float
+    soc_upper: float
+    """The next SOC (paper Eq. 3) must stay within [soc_lower, soc_upper]."""
+    soc_safe_lower: float
+    soc_safe_upper: float
+    """Strictly between these, one step within the power limit cannot leave the SOC window: only
+    the power limit is checked."""
+    bisection_steps: int
+    bisection_gap: float
+    """The bisection towards the relieving limit stops after that many steps or that gap."""
 
 
 class NeuralPolicy(Policy):
@@ -77,6 +100,26 @@ class NeuralPolicy(Policy):
         """Steps decided by the rule because an input was out of range (since the last reset)."""
         self.projections = 0
         """Steps where the safety layer moved u for the battery's power or SOC bounds."""
+
+    @property
+    def input_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(lower, upper) per feature, in ``features.names`` order: the training data's input
+        ranges widened by ``ood_margin``; a feature outside them makes the rule decide."""
+        return tuple(self._lo), tuple(self._hi)
+
+    @property
+    def safety_limits(self) -> SafetyLimits:
+        """The safety layer's limits and the constants of its bisection."""
+        return SafetyLimits(
+            battery_power_coefficients=self._b,
+            power_limit_w=self._p_max,
+            soc_lower=self._soc_lower,
+            soc_upper=self._soc_upper,
+            soc_safe_lower=self._soc_safe_lo,
+            soc_safe_upper=self._soc_safe_hi,
+            bisection_steps=_BISECTION_STEPS,
+            bisection_gap=_BISECTION_GAP,
+        )
 
     # -- network ---------------------------------------------------------------------------------
 
@@ -173,7 +216,7 @@ class NeuralPolicy(Policy):
                 good = mid
             else:
                 bad = mid
-            if abs(good - bad) < 1e-12:
+            if abs(good - bad) < _BISECTION_GAP:
                 break
         return good
 

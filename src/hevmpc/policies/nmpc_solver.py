@@ -29,8 +29,10 @@ SIGTERM) during a solve is raised, not taken for a failed solve.
 from __future__ import annotations
 
 import math
+import tempfile
 from collections import Counter
 from dataclasses import dataclass, replace
+from pathlib import Path
 from time import perf_counter
 from typing import Any
 
@@ -77,6 +79,55 @@ class NmpcSolution:
     @property
     def accepted(self) -> bool:
         return self.status == ACCEPTED
+
+
+@dataclass(frozen=True)
+class NmpcCodegen:
+    """What generating C of a solver needs: its CasADi functions and the numbers of its NLP.
+
+    The decision vector is stage by stage SOC(k), u(k), then SOC(N) (``stride`` per stage); the
+    constraints ``rows`` per stage; the parameters one column of ``STAGE_PARAMETERS`` per stage.
+    ``lbx``/``ubx`` are the bound templates ``solve`` starts from (it sets SOC(0) and the u
+    bounds of each step); ``lbg``/``ubg`` the constraint bounds, fixed."""
+
+    solver: ca.Function
+    """The NLP solver, (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0) -> (x, f, g, lam_x, lam_g, lam_p)."""
+    rollout: ca.Function
+    """``NmpcSolver.rollout``: (SOC0, u, parameters) -> (SOC(1..N), fuel g, battery power W)."""
+    seed: ca.Function | None
+    """The seed's candidate evaluation (``NmpcSolver`` module docstring), None without a seed."""
+    seed_grid: FloatArray
+    """The candidates' positions in [0, 1] between a stage's u bounds."""
+    lbx: FloatArray
+    ubx: FloatArray
+    lbg: FloatArray
+    ubg: FloatArray
+    warm_multipliers: bool
+    """Whether a warm start passes the shifted multipliers to the solver."""
+    stride: int = STRIDE
+    rows: int = ROWS
+
+    @property
+    def functions(self) -> tuple[ca.Function, ...]:
+        return (self.solver, self.rollout) + ((self.seed,) if self.seed is not None else ())
+
+    @property
+    def nx(self) -> int:
+        return int(self.solver.sparsity_in("x0").numel())
+
+    @property
+    def ng(self) -> int:
+        return int(self.solver.sparsity_in("lbg").numel())
+
+    def generate(self, basename: str) -> dict[str, str]:
+        """CasADi's C of ``functions`` (``CodeGenerator``, with its header): ``{basename}.c`` and
+        ``{basename}.h`` -> text."""
+        with tempfile.TemporaryDirectory(prefix="hevmpc-nmpc-codegen-") as tmp:
+            generator = ca.CodeGenerator(f"{basename}.c", {"with_header": True})
+            for function in self.functions:
+                generator.add(function)
+            generator.generate(tmp + "/")
+            return {name: (Path(tmp) / name).read_text() for name in (f"{basename}.c", f"{basename}.h")}
 
 
 class NmpcSolver:
@@ -450,3 +501,24 @@ class NmpcSolver:
         if elapsed_s > self.settings.max_solve_time_s:
             return TIME_CAP
         return ACCEPTED
+
+    # -- code generation -------------------------------------------------------------------------
+
+    def codegen(self) -> NmpcCodegen:
+        """This solver for code generation: its CasADi functions and bound templates (copies;
+        the u entries, which every solve sets from the step's bounds, hold 0 and 1).
+
+        Only ``sqp`` with ``qrqp`` generates self-contained C; the rescue solver is not part of it."""
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx[1::STRIDE], ubx[1::STRIDE] = 0.0, 1.0
+        return NmpcCodegen(
+            solver=self._nlpsol,
+            rollout=self.rollout,
+            seed=self._seed,
+            seed_grid=self._seed_grid.copy(),
+            lbx=lbx,
+            ubx=ubx,
+            lbg=self._lbg.copy(),
+            ubg=self._ubg.copy(),
+            warm_multipliers=bool(self._warm_multipliers),
+        )

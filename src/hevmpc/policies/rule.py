@@ -43,6 +43,30 @@ class RulePolicy(Policy):
         self._soc_ref = vehicle.params.battery.soc_reference
         self._ev_speed_mps = self.settings.ev_speed_max_kph * KPH_TO_MPS
 
+    # -- calibration, as the split uses it (the C port prints these very doubles) ----------------
+
+    @property
+    def speed_grid_radps(self) -> tuple[float, ...]:
+        """Engine speeds of the best-BSFC torque table (the engine map's speed axis)."""
+        return tuple(self._speed_grid)
+
+    @property
+    def best_torque_nm(self) -> tuple[float, ...]:
+        """The engine's best-BSFC torque at each of ``speed_grid_radps``: the assist's target at
+        SOC_ref, interpolated linearly and held at the ends."""
+        return tuple(self._best_torque)
+
+    @property
+    def soc_reference(self) -> float:
+        """SOC_ref of the battery: the electric-drive threshold is ``ev_torque_max_nm`` there and
+        the assist's target is raised in proportion to SOC_ref - SOC."""
+        return self._soc_ref
+
+    @property
+    def ev_speed_max_mps(self) -> float:
+        """``settings.ev_speed_max_kph`` in m/s: electric drive only below it."""
+        return self._ev_speed_mps
+
     def decide(self, obs: Observation) -> Decision:
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
