@@ -18,6 +18,7 @@ lint: setup
 	$(VENV)/bin/ruff check src tests benchmarks tools
 	$(VENV)/bin/ruff format --check src tests benchmarks tools
 	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
 
 # PIL toolchain (Debian): the ARM cross compiler and QEMU user mode, installed only if absent
 .PHONY: pil-deps

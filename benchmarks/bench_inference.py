@@ -31,9 +31,9 @@ import numpy as np
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.export.c_code import write_c
 from hevmpc.export.parity import CPolicy, compile_c, random_inputs
-from hevmpc.learn.features import paper_features
-from hevmpc.learn.network import random_network
 from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import random_network
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.sim.simulator import preview_windows
 from hevmpc.vehicle.plant import Plant

@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from hevmpc.cycles.registry import resolve_cycle
-from hevmpc.learn.features import paper_features
-from hevmpc.learn.network import random_network
 from hevmpc.pil import run_pil
 from hevmpc.pil.controllers import STRATEGIES, controller
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import random_network
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.vehicle import Vehicle
 

@@ -26,9 +26,9 @@ import numpy as np
 
 from hevmpc.learn.config import default_train_config
 from hevmpc.learn.dataset import load_dataset, split_by_drive, write_dataset
-from hevmpc.learn.network import minmax_normalisation
 from hevmpc.learn.synthetic import ecms_dataset, smooth_dataset
 from hevmpc.learn.training import Problem, torch_threads, train_one
+from hevmpc.policies.network import minmax_normalisation
 
 HORIZON = 10
 

@@ -27,9 +27,9 @@ import sys
 from pathlib import Path
 
 from hevmpc.cycles.cycle import Cycle
-from hevmpc.dp.equivalence import FORMS, EquivalenceFactor
 from hevmpc.dp.settings import default_dp_settings, with_overrides
 from hevmpc.dp.study import run_dp
+from hevmpc.policies.equivalence import FORMS, EquivalenceFactor
 from hevmpc.vehicle.vehicle import Vehicle
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src" / "hevmpc" / "dp" / "default_lambda.json"

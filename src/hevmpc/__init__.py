@@ -45,7 +45,7 @@ _EXPORTS: dict[str, str] = {
     "DpProblem": "hevmpc.dp.solver",
     "DpPolicy": "hevmpc.dp.policy",
     "dp_reference": "hevmpc.dp.reference",
-    "EquivalenceFactor": "hevmpc.dp.equivalence",
+    "EquivalenceFactor": "hevmpc.policies.equivalence",
     "InputError": "hevmpc.errors",
 }
 
@@ -94,7 +94,6 @@ if TYPE_CHECKING:
     from hevmpc.cycles.cycle import Cycle
     from hevmpc.cycles.registry import resolve_cycle
     from hevmpc.cycles.standard import standard_cycle
-    from hevmpc.dp.equivalence import EquivalenceFactor
     from hevmpc.dp.policy import DpPolicy
     from hevmpc.dp.reference import dp_reference
     from hevmpc.dp.solver import DpProblem, solve_dp
@@ -103,6 +102,7 @@ if TYPE_CHECKING:
     from hevmpc.policies.aecms import AecmsPolicy
     from hevmpc.policies.base import Decision, Observation, Policy
     from hevmpc.policies.ecms import EcmsPolicy
+    from hevmpc.policies.equivalence import EquivalenceFactor
     from hevmpc.policies.neural import NeuralPolicy
     from hevmpc.policies.nmpc import NmpcPolicy
     from hevmpc.policies.rule import RulePolicy

@@ -11,7 +11,7 @@ import pytest
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.standard import standard_cycle
-from hevmpc.dp.equivalence import EquivalenceFactor
+from hevmpc.policies.equivalence import EquivalenceFactor
 
 GRID = ("--soc-points", "101", "--split-points", "21")
 

@@ -13,8 +13,6 @@ import pytest
 
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.errors import InputError
-from hevmpc.learn.features import paper_features
-from hevmpc.learn.network import random_network
 from hevmpc.pil import c_harness, counting, run_pil, toolchain
 from hevmpc.pil.cli import pil_command
 from hevmpc.pil.controllers import controller
@@ -22,6 +20,8 @@ from hevmpc.pil.process import ControllerProcess
 from hevmpc.pil.protocol import Layout
 from hevmpc.pil.run import select_steps, truncate
 from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import random_network
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.policies.nmpc_settings import default_nmpc_settings

@@ -5,8 +5,8 @@ default_strategies.toml)."""
 import pytest
 
 from hevmpc.cycles.standard import standard_cycle
-from hevmpc.policies.ecms import tune_equivalence_factor
 from hevmpc.policies.settings import default_settings
+from hevmpc.sim.tuning import tune_equivalence_factor
 
 
 def test_shipped_equivalence_factor_reproduces(vehicle):

@@ -9,10 +9,10 @@ import pytest
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.standard import standard_cycle
-from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.dp.lambda_fit import LambdaProfile, fit_lambda
 from hevmpc.dp.solver import solve_dp
 from hevmpc.dp.study import equivalence_from_result
+from hevmpc.policies.equivalence import EquivalenceFactor
 
 SOC_RANGE = np.linspace(0.4, 0.8, 81)
 

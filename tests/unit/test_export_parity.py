@@ -12,8 +12,8 @@ import pytest
 from hevmpc.errors import InputError
 from hevmpc.export import parity
 from hevmpc.export.cli import export_command
-from hevmpc.learn.features import paper_features
-from hevmpc.learn.network import Network, random_network
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural import NeuralPolicy
 
 HORIZON = 10

@@ -10,8 +10,8 @@ import pytest
 
 from hevmpc.errors import InputError
 from hevmpc.learn.dataset import load_dataset, samples_hash, split_by_drive, write_dataset
-from hevmpc.learn.features import FeatureExtractor, feature_matrix, paper_features, parse_feature
 from hevmpc.learn.synthetic import smooth_dataset, smooth_label
+from hevmpc.policies.features import FeatureExtractor, feature_matrix, paper_features, parse_feature
 
 HORIZON = 4
 

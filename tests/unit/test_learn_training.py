@@ -13,10 +13,10 @@ from hevmpc.errors import InputError
 from hevmpc.learn.cli import train_command
 from hevmpc.learn.config import TrainConfig, default_train_config, load_train_config
 from hevmpc.learn.dataset import Dataset, load_dataset, write_dataset
-from hevmpc.learn.network import Network
 from hevmpc.learn.synthetic import smooth_dataset
 from hevmpc.learn.train import train_network, train_policy
 from hevmpc.learn.training import Layout, forward, init_params, jacobian
+from hevmpc.policies.network import Network
 
 HORIZON = 3
 SMALL = """

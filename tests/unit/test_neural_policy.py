@@ -12,9 +12,9 @@ import pytest
 
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.errors import InputError
-from hevmpc.learn.features import paper_features
-from hevmpc.learn.network import WEIGHTS_FILE, Network, random_network
 from hevmpc.policies import Observation, Preview, make_policy
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import WEIGHTS_FILE, Network, random_network
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.rule import RulePolicy
 from hevmpc.sim.simulator import preview_windows, simulate

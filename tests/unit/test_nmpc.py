@@ -15,11 +15,11 @@ import pytest
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.standard import standard_cycle
-from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.errors import InputError
 from hevmpc.policies import nmpc as nmpc_module
 from hevmpc.policies.base import Observation, Preview
 from hevmpc.policies.ecms import EcmsPolicy
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc import NmpcPolicy, load_equivalence_factor
 from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS, StageData
 from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings, load_nmpc_settings
@@ -418,6 +418,7 @@ def test_lambda_for_another_vehicle_is_refused_and_a_changed_vehicle_gets_its_ow
     from tests.conftest import urban_cycle
 
     from hevmpc.cycles.route import builtin
+    from hevmpc.dp.study import vehicle_lambda
 
     bigger = vehicle.with_params({"battery.capacity_as": 2 * vehicle.params.battery.capacity_as})
     path = tmp_path / "lambda.json"
@@ -425,19 +426,23 @@ def test_lambda_for_another_vehicle_is_refused_and_a_changed_vehicle_gets_its_ow
     lam.to_json(path)
     with pytest.raises(InputError, match="another vehicle"):
         NmpcPolicy(bigger, horizon=2, lambda_file=path)
+    with pytest.raises(InputError, match="another vehicle"):  # the packaged default is the default vehicle's
+        NmpcPolicy(bigger, horizon=2)
     assert (
         NmpcPolicy(bigger, horizon=2, lambda_file=path, allow_other_vehicle=True).lambda_origin
         == f"file:{path}"
     )
-    # no lambda given: one is derived for the changed vehicle (on stand-in drives here) and cached
+    # the changed vehicle's own lambda: derived (on stand-in drives here) and cached
     monkeypatch.setenv("HEVMPC_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(
-        builtin, "builtin_trained_drives", lambda: [urban_cycle(225, 14.0, "a"), urban_cycle(150, 18.0, "b")]
-    )
-    policy = NmpcPolicy(bigger, horizon=2)
-    assert policy.lambda_origin.startswith("derived for this vehicle")
-    derived = policy.problem.describe()["lambda"]
-    assert derived["lambda0"] < 0 and derived["lambda0"] != lam.lambda0
+    drives = [urban_cycle(225, 14.0, "a"), urban_cycle(150, 18.0, "b")]
+    monkeypatch.setattr(builtin, "builtin_trained_drives", lambda: drives)
+    derived = vehicle_lambda(bigger)
+    assert derived.lambda0 < 0 and derived.lambda0 != lam.lambda0
+    assert derived.source["vehicle_sha256"] == bigger.content_hash
     assert len(list((tmp_path / "cache" / "lambda").glob("*.json"))) == 1
     monkeypatch.setattr(builtin, "builtin_trained_drives", lambda: pytest.fail("the cache was not used"))
-    assert NmpcPolicy(bigger, horizon=2).problem.describe()["lambda"] == derived
+    assert vehicle_lambda(bigger) == derived
+    assert (
+        NmpcPolicy(bigger, horizon=2, equivalence_factor=derived).problem.describe()["lambda"]["lambda0"]
+        == derived.lambda0
+    )

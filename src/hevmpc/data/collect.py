@@ -61,7 +61,7 @@ class CollectionConfig(BaseModel):
     lambda_file: str | None = None
     """lambda.json for the NMPC; the package default when absent."""
     features: list[str] | None = None
-    """Feature names (hevmpc.learn.features); default: the paper's plus the richer set."""
+    """Feature names (hevmpc.policies.features); default: the paper's plus the richer set."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class Episode:
 
 def default_features(horizon: int) -> list[str]:
     """The paper's inputs (SOC, previewed accelerations) plus what richer sets need."""
-    from hevmpc.learn.features import paper_features
+    from hevmpc.policies.features import paper_features
 
     extra = [
         "speed_mps",
@@ -90,7 +90,7 @@ class _Recorder(Policy):
 
     def __init__(self, nmpc: Any, features: Sequence[str]) -> None:
         super().__init__(nmpc.vehicle)
-        from hevmpc.learn.features import FeatureExtractor
+        from hevmpc.policies.features import FeatureExtractor
 
         self.nmpc = nmpc
         self.extract = FeatureExtractor(features)

@@ -31,7 +31,7 @@ _EXPORTS = {
     "LambdaProfile": "hevmpc.dp.lambda_fit",
     "lambda_profile": "hevmpc.dp.lambda_fit",
     "fit_lambda": "hevmpc.dp.lambda_fit",
-    "EquivalenceFactor": "hevmpc.dp.equivalence",
+    "EquivalenceFactor": "hevmpc.policies.equivalence",
 }
 
 __all__ = sorted(_EXPORTS)

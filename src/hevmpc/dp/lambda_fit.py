@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from hevmpc.dp.equivalence import FORMS, EquivalenceFactor, LambdaForm
 from hevmpc.dp.model import FloatArray
 from hevmpc.dp.solver import DpResult
+from hevmpc.policies.equivalence import FORMS, EquivalenceFactor, LambdaForm
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hevmpc.dp.equivalence import LambdaForm
 from hevmpc.errors import InputError
+from hevmpc.policies.equivalence import LambdaForm
 
 DpModel = Literal["plant", "control"]
 LambdaMethod = Literal["costate", "average_drive"]

@@ -18,7 +18,6 @@ import numpy as np
 
 from hevmpc import __version__
 from hevmpc.cycles.cycle import Cycle
-from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.dp.lambda_fit import (
     LambdaFit,
     LambdaProfile,
@@ -31,6 +30,7 @@ from hevmpc.dp.lambda_fit import (
 from hevmpc.dp.policy import DpPolicy
 from hevmpc.dp.settings import DpSettings, default_dp_settings
 from hevmpc.dp.solver import DpProblem, DpResult
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.sim.simulator import simulate
 from hevmpc.sim.trajectory import Trajectory
 from hevmpc.vehicle.vehicle import Vehicle
@@ -210,3 +210,27 @@ def costate_lambda(
         "hevmpc_version": __version__,
     }
     return costate_factor(medians, s.lambda_restoring_slope_g, ref, source), table
+
+
+LAMBDA_CACHE_SUBDIR = "lambda"
+
+
+def vehicle_lambda(vehicle: Vehicle) -> EquivalenceFactor:
+    """This vehicle's co-state lambda on the default route's built-in trained drives (what the
+    default study's lambda is for the default vehicle), cached by the vehicle's content hash
+    (``$HEVMPC_CACHE_DIR/lambda``): about ten seconds the first time."""
+    from hevmpc.cycles.route.builtin import builtin_trained_drives
+    from hevmpc.dp.reference import cache_dir
+
+    path = cache_dir().parent / LAMBDA_CACHE_SUBDIR / f"{vehicle.content_hash[:32]}.json"
+    if path.is_file():
+        return EquivalenceFactor.from_json(path)
+    factor, _ = costate_lambda(vehicle, builtin_trained_drives())
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        factor.to_json(tmp)
+        tmp.replace(path)
+    except OSError:
+        pass  # a cache that cannot be written only costs time
+    return factor

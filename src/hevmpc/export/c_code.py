@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hevmpc.learn.network import Network
+from hevmpc.policies.network import Network
 
 HEADER = "hevmpc_policy.h"
 SOURCE = "hevmpc_policy.c"

@@ -25,7 +25,7 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
     from hevmpc.export import parity
     from hevmpc.export.c_code import write_c
     from hevmpc.export.onnx_model import write_onnx
-    from hevmpc.learn.network import Network
+    from hevmpc.policies.network import Network
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
@@ -71,8 +71,8 @@ def export_command(
 ) -> None:
     """Export a trained policy's network as C99 (hevmpc_policy.h/.c) or ONNX (policy.onnx)."""
     from hevmpc.errors import InputError
-    from hevmpc.learn.network import Network
     from hevmpc.outputs import atomic_output_dir, check_output_dir
+    from hevmpc.policies.network import Network
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hevmpc.learn.network import Network
+from hevmpc.policies.network import Network
 
 ONNX_FILE = "policy.onnx"
 OPSET = 17

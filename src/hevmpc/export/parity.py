@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hevmpc.learn.network import Network
+from hevmpc.policies.network import Network
 
 FloatArray = NDArray[np.float64]
 

@@ -1,7 +1,7 @@
 """NMPC-labelled datasets on disk (SPEC: Datasets): one reader and one writer for everybody.
 
 A DATASET_DIR holds Parquet files (``*.parquet``, one row per sample) with the columns
-``drive_id``, ``step``, the input features (named as in ``hevmpc.learn.features``), the optimal
+``drive_id``, ``step``, the input features (named as in ``hevmpc.policies.features``), the optimal
 sequence ``u_0`` ... ``u_{N-1}``, ``status`` ("ok" for a solver success; any other row is never
 trained on) and ``solve_us``, plus a ``dataset.json`` with at least ``features`` (names in
 order), ``horizon``, ``config``, ``vehicle``, ``code_version`` and ``hash``.
@@ -28,7 +28,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from hevmpc.errors import InputError
-from hevmpc.learn.features import output_names, parse_features
+from hevmpc.policies.features import output_names, parse_features
 
 DATASET_JSON = "dataset.json"
 REQUIRED_META = ("features", "horizon", "config", "vehicle", "code_version", "hash")

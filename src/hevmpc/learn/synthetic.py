@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from hevmpc.learn.dataset import samples_frame
-from hevmpc.learn.features import feature_matrix, paper_features
+from hevmpc.policies.features import feature_matrix, paper_features
 
 _ACCEL_PERSISTENCE = 0.9
 _ACCEL_STD_MPS2 = 0.6

@@ -26,8 +26,8 @@ from numpy.typing import NDArray
 
 from hevmpc.learn.config import TrainConfig, load_train_config
 from hevmpc.learn.dataset import Dataset, Split, split_by_drive
-from hevmpc.learn.features import paper_features, parse_features
-from hevmpc.learn.network import POLICY_JSON, Network, minmax_normalisation
+from hevmpc.policies.features import paper_features, parse_features
+from hevmpc.policies.network import POLICY_JSON, Network, minmax_normalisation
 from hevmpc.progress import progress_bar
 
 FloatArray = NDArray[np.float64]

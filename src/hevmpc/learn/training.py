@@ -2,7 +2,7 @@
 
 The network is a function of one flat parameter vector (layer by layer, W (out x in) row-major
 then b), so both optimisers and the Jacobian work on the same thing. Data arrive normalised
-(``hevmpc.learn.network``); the loss is the mean squared error on normalised outputs, and every
+(``hevmpc.policies.network``); the loss is the mean squared error on normalised outputs, and every
 reported error is in units of u.
 
 Levenberg-Marquardt (Hagan & Menhaj 1994, the paper's ref. 19; MATLAB ``trainlm``): per epoch

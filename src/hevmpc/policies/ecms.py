@@ -11,15 +11,14 @@ battery power limit and keep SOC_next
 default: what a production ECMS calibrates on) or the control-oriented polynomials
 (``model = "polynomial"``, the NMPC's model). The equivalence factor has SOC feedback,
 s = s0 + kp (SOC_ref - SOC); s0 is tuned once to be charge-sustaining on a reference cycle
-(``tune_equivalence_factor``), never on the cycle being evaluated. In the NMPC's terms this is
-N = 1 with lambda = -s C Vc / LHV.
+(``hevmpc.sim.tuning.tune_equivalence_factor``), never on the cycle being evaluated. In the NMPC's
+terms this is N = 1 with lambda = -s C Vc / LHV.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from hevmpc.cycles.cycle import Cycle
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.settings import EcmsSettings, default_settings
 from hevmpc.vehicle import equations as eq
@@ -87,32 +86,3 @@ class EcmsPolicy(Policy):
 
     def describe(self) -> dict[str, object]:
         return {"name": self.name, **self.settings.model_dump()}
-
-
-def tune_equivalence_factor(
-    vehicle: Vehicle,
-    cycle: Cycle,
-    settings: EcmsSettings | None = None,
-    *,
-    bracket: tuple[float, float] = (0.5, 6.0),
-    tolerance: float = 1e-3,
-) -> float:
-    """s0 that ends ``cycle`` at the SOC it started from (SOC_ref), by bisection."""
-    from hevmpc.sim.simulator import simulate
-
-    base = settings or default_settings().ecms
-    soc_ref = vehicle.params.battery.soc_reference
-
-    def final_soc_error(s0: float) -> float:
-        policy = EcmsPolicy(vehicle, base.model_copy(update={"equivalence_factor": s0}))
-        return simulate(cycle, policy, soc0=soc_ref).soc_final - soc_ref
-
-    lo, hi = bracket
-    # a larger s0 makes electricity dearer: the battery ends fuller
-    while hi - lo > tolerance:
-        mid = 0.5 * (lo + hi)
-        if final_soc_error(mid) < 0:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)

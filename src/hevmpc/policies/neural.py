@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from hevmpc.errors import InputError
-from hevmpc.learn.features import FeatureExtractor
-from hevmpc.learn.network import Network
 from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.features import FeatureExtractor
+from hevmpc.policies.network import Network
 from hevmpc.policies.rule import RulePolicy
 from hevmpc.vehicle.vehicle import Vehicle
 

@@ -15,9 +15,9 @@ default_lambda.json`` (the DP co-state along the default route's trained drives,
 slope); until that file exists, a constant lambda derived from the ECMS factor,
 lambda = -s0 C Vc(SOC_ref) / LHV, marked as such in ``describe()``. ``lambda_file`` takes another
 lambda.json. A lambda records the vehicle it was made for (``source["vehicle_sha256"]``): one
-made for another vehicle is refused (``allow_other_vehicle`` overrides), and a vehicle other than
-the default gets its own, derived once by the DP on the default route's built-in trained drives
-and cached (``derived_lambda``). The NMPC never fits lambda on the cycle it drives.
+made for another vehicle is refused (``allow_other_vehicle`` overrides); ``hevmpc simulate``
+derives one for a vehicle that has none (``hevmpc.dp.study.vehicle_lambda``, cached) and says so.
+The NMPC never fits lambda on the cycle it drives.
 
 Faults never stop the loop: a solve counts only if the solver reports success and the answer is
 finite, within bounds and in time. Otherwise the step falls back (``Decision.fallback``) to the
@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc_problem import FloatArray, NmpcProblem, StageData
 from hevmpc.policies.nmpc_settings import NmpcSettings, SolverName, default_nmpc_settings
 from hevmpc.policies.nmpc_solver import Guess, NmpcSolution, NmpcSolver
@@ -74,7 +74,6 @@ def ecms_equivalence_factor(vehicle: Vehicle) -> EquivalenceFactor:
 
 
 VEHICLE_KEY = "vehicle_sha256"
-LAMBDA_CACHE_SUBDIR = "lambda"
 
 
 def check_vehicle(factor: EquivalenceFactor, vehicle: Vehicle, where: str) -> None:
@@ -84,38 +83,16 @@ def check_vehicle(factor: EquivalenceFactor, vehicle: Vehicle, where: str) -> No
         raise InputError(
             f"{where}: lambda made for another vehicle ({factor.source.get('vehicle', '?')}, "
             f"{str(made_for)[:12]}) than {vehicle.params.name!r} ({vehicle.content_hash[:12]}); "
-            "make one for this vehicle with hevmpc dp, or force it"
+            "give this vehicle its own (hevmpc dp, or hevmpc.dp.study.vehicle_lambda), or force it"
         )
-
-
-def derived_lambda(vehicle: Vehicle) -> EquivalenceFactor:
-    """This vehicle's co-state lambda on the default route's built-in trained drives, cached by
-    the vehicle's content hash (``$HEVMPC_CACHE_DIR/lambda``)."""
-    from hevmpc.cycles.route.builtin import builtin_trained_drives
-    from hevmpc.dp.reference import cache_dir
-
-    path = cache_dir().parent / LAMBDA_CACHE_SUBDIR / f"{vehicle.content_hash[:32]}.json"
-    if path.is_file():
-        return EquivalenceFactor.from_json(path)
-    from hevmpc.dp.study import costate_lambda
-
-    factor, _ = costate_lambda(vehicle, builtin_trained_drives())
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        factor.to_json(tmp)
-        tmp.replace(path)
-    except OSError:
-        pass  # a cache that cannot be written only costs time
-    return factor
 
 
 def load_equivalence_factor(
     vehicle: Vehicle, lambda_file: str | Path | None = None, *, allow_other_vehicle: bool = False
 ) -> tuple[EquivalenceFactor, str]:
     """lambda(SOC) and where it came from: ``lambda_file``, else the packaged default study's
-    ``default_lambda.json`` (for the vehicle it was made for), else one derived for this vehicle
-    (``derived_lambda``), else the ECMS-derived stand-in."""
+    ``default_lambda.json`` (for the vehicle it was made for; another vehicle needs its own:
+    ``hevmpc.dp.study.vehicle_lambda``), else the ECMS-derived stand-in."""
     if lambda_file is not None:
         factor = EquivalenceFactor.from_json(lambda_file)
         if not allow_other_vehicle:
@@ -125,11 +102,9 @@ def load_equivalence_factor(
     if packaged.is_file():
         with resources.as_file(packaged) as path:
             factor = EquivalenceFactor.from_json(path)
-        if allow_other_vehicle or factor.source.get(VEHICLE_KEY) in (None, vehicle.content_hash):
-            return factor, DEFAULT_LAMBDA_FILE
-        return derived_lambda(
-            vehicle
-        ), "derived for this vehicle (DP co-state, default route's trained drives)"
+        if not allow_other_vehicle:
+            check_vehicle(factor, vehicle, f"{DEFAULT_LAMBDA_FILE} (the default vehicle's)")
+        return factor, DEFAULT_LAMBDA_FILE
     return ecms_equivalence_factor(vehicle), "ecms-derived"
 
 

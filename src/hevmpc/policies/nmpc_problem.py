@@ -32,8 +32,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from hevmpc.dp.equivalence import EquivalenceFactor
 from hevmpc.policies.base import Preview
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc_settings import ModelName, SmoothModelSettings, SocBoundSettings
 from hevmpc.vehicle.control_model import ControlModel
 from hevmpc.vehicle.smooth_model import SmoothControlModel, smooth_model

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hevmpc.errors import InputError
-from hevmpc.learn.features import output_names, parse_features
+from hevmpc.policies.features import output_names, parse_features
 
 FloatArray = NDArray[np.float64]
 
