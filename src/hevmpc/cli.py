@@ -129,6 +129,21 @@ def simulate(
     soc0: Annotated[float | None, typer.Option("--soc0", help="Initial SOC (default SOC_ref).")] = None,
     vehicle: VehicleOption = None,
     horizon: Annotated[int, typer.Option("--horizon", help="Preview / prediction horizon N.")] = 10,
+    strategies_config: Annotated[
+        Path | None,
+        typer.Option(
+            "--strategies-config",
+            help="Strategy settings (TOML, tables rule, ecms, aecms) merged over the shipped "
+            "default_strategies.toml: only the keys it changes (rule, ecms, aecms).",
+        ),
+    ] = None,
+    ecms_factor: Annotated[
+        float | None,
+        typer.Option(
+            "--ecms-factor",
+            help="Equivalence factor s0 of ecms and aecms (over --strategies-config and the default).",
+        ),
+    ] = None,
     dp_reference: Annotated[
         bool,
         typer.Option(
@@ -155,6 +170,8 @@ def simulate(
     for flag, given, takers in (
         ("--policy", policy is not None, {"dnn"}),
         ("--lambda", lambda_file is not None, {"nmpc"}),
+        ("--strategies-config", strategies_config is not None, {"rule", "ecms", "aecms"}),
+        ("--ecms-factor", ecms_factor is not None, {"ecms", "aecms"}),
     ):
         if given and strategy not in takers:
             raise InputError(
@@ -162,6 +179,14 @@ def simulate(
             )
     if horizon < 1:
         raise InputError(f"--horizon {horizon}: must be at least 1")
+    calibration = None
+    if strategies_config is not None or ecms_factor is not None:
+        from hevmpc.policies.settings import default_settings, load_settings
+
+        calibration = load_settings(strategies_config) if strategies_config else default_settings()
+        if ecms_factor is not None:
+            change = {strategy: {"equivalence_factor": ecms_factor}}
+            calibration = calibration.with_changes(change, "--ecms-factor")
     veh = resolve_vehicle(vehicle)
     drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
     options: dict[str, object] = {}
@@ -169,6 +194,8 @@ def simulate(
         options["policy_dir"] = policy
     if lambda_file is not None:
         options["lambda_file"] = lambda_file
+    if calibration is not None:
+        options["settings"] = getattr(calibration, strategy)
     if strategy == "nmpc":
         options["allow_other_vehicle"] = force  # SPEC: --force accepts a lambda made for another vehicle
     if strategy in {"nmpc", "dnn"}:

@@ -20,12 +20,30 @@ Thresholds live in ``default_strategies.toml``.
 
 from __future__ import annotations
 
+from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.settings import RuleSettings, default_settings
 from hevmpc.vehicle.plant import interp1
 from hevmpc.vehicle.vehicle import KPH_TO_MPS, Vehicle
 
 _ENGINE_ONLY = Decision(1.0)
+
+
+def _check_soc_window(settings: RuleSettings, vehicle: Vehicle) -> None:
+    """The SOC thresholds must lie in [soc_lower, soc_reference) of the vehicle's battery: the
+    electric-drive threshold divides by soc_reference - ev_soc_min (zero or negative inverts it),
+    and a threshold below soc_lower never acts."""
+    battery = vehicle.params.battery
+    low, ref = battery.soc_lower, battery.soc_reference
+    for key in ("ev_soc_min", "assist_soc_min"):
+        value = getattr(settings, key)
+        if not low <= value < ref:
+            raise InputError(
+                f"vehicle {vehicle.params.name!r}: the rule strategy (also the NMPC's and the "
+                f"DNN's fallback) needs rule.{key} = {value} within [battery.soc_lower = {low}, "
+                f"battery.soc_reference = {ref}); change the vehicle's SOC window or the rule's "
+                "thresholds"
+            )
 
 
 class RulePolicy(Policy):
@@ -37,6 +55,7 @@ class RulePolicy(Policy):
     def __init__(self, vehicle: Vehicle, settings: RuleSettings | None = None) -> None:
         super().__init__(vehicle)
         self.settings = settings or default_settings().rule
+        _check_soc_window(self.settings, vehicle)
         engine = vehicle.engine
         self._speed_grid = engine.speed_radps.tolist()
         self._best_torque = engine.best_efficiency_torque(engine.speed_radps).tolist()

@@ -1,19 +1,31 @@
-"""Typed, validated strategy settings read from ``default_strategies.toml``."""
+"""Typed, validated strategy settings read from ``default_strategies.toml``.
+
+A settings file (``hevmpc simulate --strategies-config FILE``) holds only what it changes: its
+tables are merged key by key over the defaults and the result validated as the defaults are, so
+a misspelt key or an impossible value is an error naming the file and the key.
+"""
 
 from __future__ import annotations
 
 import functools
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hevmpc.settings_io import read_settings_text, validate_toml
+from hevmpc.settings_io import merged_over, parse_toml, read_settings_text, validate_data
+
+DEFAULT_FILE = "default_strategies.toml"
+EquivalenceFactor = Annotated[float, Field(gt=0.0)]
+"""s > 0: electrical energy has a price (s <= 0 would make discharging free or a gain)."""
+SplitGridPoints = Annotated[int, Field(ge=2)]
+"""At least both ends of [0, 1]."""
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and infinity are legal TOML floats; no calibration number may be one
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class RuleSettings(_Frozen):
@@ -30,13 +42,13 @@ class RuleSettings(_Frozen):
 
 
 class EcmsSettings(_Frozen):
-    equivalence_factor: float
+    equivalence_factor: EquivalenceFactor
     """s0: dimensionless weight of electrical energy against fuel energy."""
     soc_feedback_gain: float
     """kp in s = s0 + kp (SOC_ref - SOC)."""
     reference_cycle: str
     """Cycle on which s0 was tuned to be charge-sustaining."""
-    split_grid_points: int
+    split_grid_points: SplitGridPoints
     """Number of candidate splits on [0, 1]."""
     model: Literal["maps", "polynomial"]
     """Which model the strategy minimises on: the component maps or the control-oriented fit."""
@@ -45,7 +57,7 @@ class EcmsSettings(_Frozen):
 class AecmsSettings(_Frozen):
     """Adaptive ECMS: the ECMS minimisation with a clamped PI law on the SOC error."""
 
-    equivalence_factor: float
+    equivalence_factor: EquivalenceFactor
     """s0: the factor at SOC_ref with an empty integrator."""
     soc_feedback_gain: float
     """kp in s = s0 + kp e + ki * integral of e dt, e = SOC_ref - SOC (per unit SOC)."""
@@ -57,7 +69,7 @@ class AecmsSettings(_Frozen):
     """Upper clamp on s; the integrator holds while s sits here and e would push it higher."""
     tuning_drives: tuple[str, ...]
     """Drives s0, kp and ki were tuned on (tools/tune_aecms.py), never the ones evaluated."""
-    split_grid_points: int
+    split_grid_points: SplitGridPoints
     """Number of candidate splits on [0, 1] in the per-step minimisation."""
     model: Literal["maps", "polynomial"]
     """Which model the strategy minimises on: the component maps or the control-oriented fit."""
@@ -66,22 +78,43 @@ class AecmsSettings(_Frozen):
     def _check(self) -> AecmsSettings:
         if not self.equivalence_factor_min < self.equivalence_factor_max:
             raise ValueError("equivalence_factor_min must be below equivalence_factor_max")
+        if not self.equivalence_factor_min <= self.equivalence_factor <= self.equivalence_factor_max:
+            raise ValueError(
+                f"equivalence_factor {self.equivalence_factor} must lie within equivalence_factor_min "
+                f"and equivalence_factor_max [{self.equivalence_factor_min}, "
+                f"{self.equivalence_factor_max}]"
+            )
         if self.soc_integral_gain_per_s < 0 or self.soc_feedback_gain < 0:
             raise ValueError("soc_feedback_gain and soc_integral_gain_per_s must not be negative")
         return self
 
 
 class StrategySettings(_Frozen):
+    """Every strategy's calibration, one table each."""
+
     rule: RuleSettings
     ecms: EcmsSettings
     aecms: AecmsSettings
 
+    def with_changes(self, changes: dict[str, dict[str, Any]], source: str) -> StrategySettings:
+        """A copy with ``{table: {key: value}}`` changed, validated as a file is (errors name
+        ``source``)."""
+        return validate_data(StrategySettings, merged_over(self.model_dump(), changes), source)
+
+
+def _default_data() -> dict[str, Any]:
+    text = resources.files("hevmpc.policies").joinpath(DEFAULT_FILE).read_text()
+    return parse_toml(text, DEFAULT_FILE)
+
 
 @functools.cache
 def default_settings() -> StrategySettings:
-    text = resources.files("hevmpc.policies").joinpath("default_strategies.toml").read_text()
-    return validate_toml(StrategySettings, text, "default_strategies.toml")
+    """The shipped calibration (``default_strategies.toml``)."""
+    return validate_data(StrategySettings, _default_data(), DEFAULT_FILE)
 
 
 def load_settings(path: str | Path) -> StrategySettings:
-    return validate_toml(StrategySettings, read_settings_text(path, "strategy settings"), str(path))
+    """A strategy settings file merged over the defaults: it holds only the tables and keys it
+    changes (a complete file works too); a bad key or value is an InputError naming the file."""
+    overrides = parse_toml(read_settings_text(path, "strategy settings"), str(path))
+    return validate_data(StrategySettings, merged_over(_default_data(), overrides), str(path))

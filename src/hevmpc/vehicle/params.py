@@ -30,7 +30,6 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from hevmpc.cycles.cycle import MIN_SAMPLE_TIME_S
-from hevmpc.errors import InputError
 from hevmpc.settings_io import read_settings_text, validate_toml
 
 DEFAULT_VEHICLE_FILE = "default_vehicle.toml"
@@ -407,9 +406,4 @@ def load_vehicle(path: str | Path | None = None) -> VehicleParams:
     if path is None:
         text = resources.files("hevmpc.vehicle").joinpath(DEFAULT_VEHICLE_FILE).read_text()
         return validate_toml(VehicleParams, text, DEFAULT_VEHICLE_FILE)
-    try:
-        text = read_settings_text(path, "vehicle file")
-    except UnicodeDecodeError as exc:
-        # settings_io turns only OSError into InputError; a binary file fails to decode instead
-        raise InputError(f"{path}: cannot read vehicle file (not UTF-8 text at byte {exc.start})") from None
-    return validate_toml(VehicleParams, text, str(path))
+    return validate_toml(VehicleParams, read_settings_text(path, "vehicle file"), str(path))
