@@ -33,6 +33,11 @@ pil-deps:
 test: lint pil-deps
 	$(PY) -m pytest -q
 
+# the fast tier: every test but those marked slow (the end-to-end runs; pyproject's markers)
+.PHONY: test-fast
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow"
+
 # the default study end to end (stages already computed in runs/default are reused)
 demo: setup
 	$(VENV)/bin/hevmpc run --out runs/default

@@ -40,7 +40,7 @@ def test_trace_obeys_eq3_and_fuel_sum_from_files(tmp_path, vehicle, urban, strat
     )
 
 
-def test_summary_keys_per_spec(vehicle, urban):
+def test_summary_has_the_spec_keys_and_prices_the_run_with_the_vehicles_prices(vehicle, urban):
     s = simulate(urban, make_policy("rule", vehicle)).summary()
     for key in [
         "strategy",
@@ -65,11 +65,18 @@ def test_summary_keys_per_spec(vehicle, urban):
     assert set(s["compute_us"]) == {"min", "mean", "median", "p99", "max"}
     for key in ("battery_capacity_as", "soc_lower", "soc_upper", "sample_time_s"):
         assert key in s["vehicle"]
-    p = vehicle.params
-    expected_cost = p.economics.fuel_price_usd_per_kg * s["fuel_kg"] + (
-        p.economics.electricity_price_usd_per_kwh * p.battery.energy_kwh * (1 - s["soc_final"])
-    )
-    assert s["cost_usd"] == pytest.approx(expected_cost)
+    # prices change the cost, never the run: a dearer fuel costs fuel_kg more per US$/kg; dearer
+    # electricity costs more for a pack that ends below full, at most refilling all of it
+    e = vehicle.params.economics
+    dearer_fuel = vehicle.with_params({"economics.fuel_price_usd_per_kg": e.fuel_price_usd_per_kg + 1.0})
+    f = simulate(urban, make_policy("rule", dearer_fuel)).summary()
+    assert (f["fuel_kg"], f["soc_final"]) == (s["fuel_kg"], s["soc_final"])
+    assert f["cost_usd"] - s["cost_usd"] == pytest.approx(s["fuel_kg"], rel=1e-9)
+    price = e.electricity_price_usd_per_kwh + 1.0
+    dearer_power = vehicle.with_params({"economics.electricity_price_usd_per_kwh": price})
+    g = simulate(urban, make_policy("rule", dearer_power)).summary()
+    assert (g["fuel_kg"], g["soc_final"]) == (s["fuel_kg"], s["soc_final"]) and s["soc_final"] < 1.0
+    assert 0.0 < g["cost_usd"] - s["cost_usd"] < vehicle.params.battery.energy_kwh
 
 
 def test_soc_correction_sign(vehicle, urban):

@@ -208,36 +208,26 @@ def test_shipped_toml_documents_every_key() -> None:
     TrainConfig.model_validate(data)
 
 
-def test_commands_register_with_typer(dataset_dir, small_config_file, tmp_path) -> None:
-    import typer
-    from typer.testing import CliRunner
+def test_hevmpc_train_then_export_as_the_program_runs_them(
+    dataset_dir, small_config_file, tmp_path, capsys
+) -> None:
+    """``hevmpc train`` and ``hevmpc export`` through the program's own entry point: a policy
+    folder that loads, then its network as ONNX that passed its parity check."""
+    from hevmpc.cli import main
 
-    from hevmpc.export.cli import export_command
-
-    app = typer.Typer()
-    app.command("train")(train_command)
-    app.command("export")(export_command)
-    runner = CliRunner()
-    assert "--data" in runner.invoke(app, ["train", "--help"]).output
-    assert "--format" in runner.invoke(app, ["export", "--help"]).output
     out = tmp_path / "p"
-    args = [
-        "train",
-        "--data",
-        str(dataset_dir),
-        "--config",
-        str(small_config_file),
-        "--quick",
-        "--out",
-        str(out),
-    ]
-    result = runner.invoke(app, args)
-    assert result.exit_code == 0, result.output
-    assert "trained" in result.output and (out / "policy.json").is_file()
-    result = runner.invoke(
-        app, ["export", "--policy", str(out), "--format", "onnx", "--out", str(tmp_path / "o")]
-    )
-    assert result.exit_code == 0, result.output
+    train = ["train", "--data", str(dataset_dir), "--config", str(small_config_file), "--quick"]
+    with pytest.raises(SystemExit) as done:
+        main([*train, "--out", str(out)])
+    assert done.value.code == 0
+    assert "trained" in capsys.readouterr().out
+    assert Network.load(out).horizon == HORIZON
+    onnx = tmp_path / "onnx"
+    with pytest.raises(SystemExit) as done:
+        main(["export", "--policy", str(out), "--format", "onnx", "--out", str(onnx)])
+    assert done.value.code == 0
+    report = json.loads((onnx / "export.json").read_text())
+    assert report["files"] == ["policy.onnx"] and report["parity"]["passed"] is True
 
 
 def test_train_policy_selects_the_papers_inputs(tmp_path, small_config_file) -> None:

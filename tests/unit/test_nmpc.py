@@ -137,9 +137,19 @@ def test_lambda_file_is_used(vehicle, tmp_path):
 
 
 @pytest.mark.parametrize("horizon", [10, 20, 30])
-def test_horizons(vehicle, horizon):
+def test_the_horizon_is_the_length_of_the_plan_and_of_the_preview_it_reads(vehicle, horizon):
     p = NmpcPolicy(vehicle, horizon=horizon)
-    assert p.horizon == horizon and p.describe()["horizon"] == horizon
+    steps = Steps(vehicle, udds_head(120), horizon)
+    k = steps.driving()[5]
+    result = p.step(steps.obs(k, 0.6))
+    assert result.source == "nmpc" and result.solution is not None
+    assert result.solution.u.shape == (horizon,) and result.solution.soc.shape == (horizon + 1,)
+    # the plan spans the whole preview: u is pinned to 0 on its steps without traction
+    idle = ~(steps.windows["moving"][k] & (steps.windows["demand_torque_nm"][k] > 0))
+    assert idle.any() and np.all(result.solution.u[idle] == 0.0)
+    # a preview of another length is refused, not cut or padded
+    with pytest.raises(ValueError, match="simulate with the same horizon"):
+        p.step(Steps(vehicle, udds_head(120), horizon - 1).obs(k, 0.6))
 
 
 @pytest.mark.parametrize("model", ["polynomial", "smooth"])
