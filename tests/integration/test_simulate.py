@@ -112,3 +112,16 @@ def test_ecms_beats_rule_on_udds(vehicle):
     rule = simulate(cycle, make_policy("rule", vehicle)).summary()
     ecms = simulate(cycle, make_policy("ecms", vehicle)).summary()
     assert ecms["fuel_kg_soc_corrected"] < rule["fuel_kg_soc_corrected"]
+
+
+def test_the_simulator_builds_the_preview_the_policy_declares(vehicle, urban):
+    from hevmpc.errors import InputError
+    from hevmpc.policies.nmpc import NmpcPolicy
+
+    assert make_policy("rule", vehicle).preview_steps == 1
+    nmpc = NmpcPolicy(vehicle, horizon=4)
+    assert nmpc.preview_steps == 4
+    t = simulate(urban, nmpc)  # no horizon given: the policy's
+    assert t.summary()["fallbacks"] == 0
+    with pytest.raises(InputError, match="horizon 3: strategy nmpc reads a preview of 4 steps"):
+        simulate(urban, nmpc, horizon=3)

@@ -2,9 +2,10 @@
 
 A policy is built once for a vehicle, ``reset`` before each drive (it may carry state within a
 drive, never across a reset) and asked ``decide(obs)`` once per step by the one simulator in
-``hevmpc.sim``. The observation carries the battery SOC, the step's speed, acceleration, demanded
-shaft torque and shaft speed, and a perfect preview of the next N steps (the paper's assumption),
-padded with standstill after the end of the cycle.
+``hevmpc.sim``; it declares the preview it needs (``preview_steps``), which the simulator reads.
+The observation carries the battery SOC, the step's speed, acceleration, demanded shaft torque
+and shaft speed, and a perfect preview of the next N steps (the paper's assumption), padded with
+standstill after the end of the cycle.
 """
 
 from __future__ import annotations
@@ -79,6 +80,12 @@ class Policy(ABC):
 
     def __init__(self, vehicle: Vehicle) -> None:
         self.vehicle = vehicle
+
+    @property
+    def preview_steps(self) -> int:
+        """Steps of preview the policy reads (element 0 is the current step); the simulator
+        builds that many. Causal strategies read only the current step."""
+        return 1
 
     def reset(self) -> None:  # noqa: B027 - stateless policies need nothing here
         """Forget everything from a previous drive."""

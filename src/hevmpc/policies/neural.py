@@ -68,6 +68,11 @@ class NeuralPolicy(Policy):
 
     name = "dnn"
 
+    @property
+    def preview_steps(self) -> int:
+        """The previewed steps its features read (at least ``horizon`` when given)."""
+        return self._preview_steps
+
     def __init__(
         self,
         vehicle: Vehicle,
@@ -84,9 +89,10 @@ class NeuralPolicy(Policy):
         self.features = FeatureExtractor(self.network.features)
         if horizon is not None and horizon < self.features.preview_length:
             raise InputError(
-                f"--horizon {horizon}: the policy in {self.policy_dir} reads a preview of "
+                f"horizon {horizon}: the policy in {self.policy_dir} reads a preview of "
                 f"{self.features.preview_length} steps"
             )
+        self._preview_steps = max(int(horizon or 0), self.features.preview_length, 1)
         margin = self.network.info.get("ood_margin", DEFAULT_OOD_MARGIN) if ood_margin is None else ood_margin
         if not margin >= 0:
             raise InputError(f"ood_margin {margin}: must be non-negative")

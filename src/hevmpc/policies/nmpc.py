@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from hevmpc.errors import InputError
+from hevmpc.interrupts import signals_deferred
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc_problem import FloatArray, NmpcProblem, StageData
@@ -164,6 +165,12 @@ class NmpcPolicy(Policy):
 
     @property
     def horizon(self) -> int:
+        """The prediction horizon N (steps)."""
+        return self.problem.horizon
+
+    @property
+    def preview_steps(self) -> int:
+        """The NMPC previews its whole horizon."""
         return self.problem.horizon
 
     def reset(self) -> None:
@@ -230,9 +237,11 @@ class NmpcPolicy(Policy):
             return None
         # the model over the planned steps (the rollout spans the horizon: pad with u = 0)
         u_full = np.concatenate([u, np.zeros(start)])
-        soc_path, _, power = self.solver.rollout(soc, u_full[None, :], stage.parameters)
-        soc_path = soc_path.full().ravel()[:remaining]
-        power = power.full().ravel()[:remaining]
+        # a CasADi call, as a solve is: a signal inside it would be swallowed (hevmpc.interrupts)
+        with signals_deferred():
+            soc_dm, _, power_dm = self.solver.rollout(soc, u_full[None, :], stage.parameters)
+            soc_path = soc_dm.full().ravel()[:remaining]
+            power = power_dm.full().ravel()[:remaining]
         pr = self.problem
         if (
             not np.isfinite(soc_path).all()

@@ -48,18 +48,23 @@ def simulate(
     policy: Policy,
     *,
     soc0: float | None = None,
-    horizon: int = DEFAULT_HORIZON,
+    horizon: int | None = None,
     vehicle: Vehicle | None = None,
 ) -> Trajectory:
     """Run ``policy`` in closed loop on ``cycle`` from ``soc0`` (default SOC_ref), with a perfect
-    preview of ``horizon`` steps, on ``vehicle`` (default the policy's); the whole trace."""
+    preview of ``horizon`` steps (default: what the policy declares, ``policy.preview_steps``),
+    on ``vehicle`` (default the policy's); the whole trace."""
     vehicle = vehicle or policy.vehicle
     battery = vehicle.params.battery
     soc = battery.soc_reference if soc0 is None else float(soc0)
     if not battery.soc_lower <= soc <= battery.soc_upper:
-        raise InputError(f"--soc0 {soc}: outside the SOC bounds [{battery.soc_lower}, {battery.soc_upper}]")
+        raise InputError(f"soc0 {soc}: outside the SOC bounds [{battery.soc_lower}, {battery.soc_upper}]")
+    needed = policy.preview_steps
+    horizon = needed if horizon is None else int(horizon)
     if horizon < 1:
-        raise InputError(f"--horizon {horizon}: must be at least 1")
+        raise InputError(f"horizon {horizon}: must be at least 1")
+    if horizon < needed:
+        raise InputError(f"horizon {horizon}: strategy {policy.name} reads a preview of {needed} steps")
     demand = vehicle.demand(cycle)
     plant = Plant(vehicle)
     drive = plant.prepare(demand)
