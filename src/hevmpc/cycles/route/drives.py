@@ -12,12 +12,12 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import tempfile
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field, replace
-from multiprocessing import get_all_start_methods, get_context
-from multiprocessing.context import BaseContext
 from pathlib import Path
+from types import FrameType
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from hevmpc.cycles.route.variation import (
     draw_settings,
 )
 from hevmpc.errors import InputError
+from hevmpc.interrupts import worker_pool
 from hevmpc.progress import progress_bar
 
 log = logging.getLogger(__name__)
@@ -209,6 +210,36 @@ def _simulate(job: _Job) -> _Done:
     )
 
 
+class _Stopped(BaseException):
+    """A pool worker's drive unwinding because the pool ends the worker (SIGTERM)."""
+
+
+_in_drive = False
+"""Whether this pool worker is inside a drive (and may have a SUMO running)."""
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    if _in_drive:
+        raise _Stopped
+    os._exit(128 + signum)
+
+
+def _simulate_in_worker(job: _Job) -> _Done:
+    """``_simulate`` in a worker of the pool. The pool ends its workers with SIGTERM; by default
+    that would leave the drive's SUMO behind (a SUMO still waiting for its TraCI connection never
+    quits, and it ignores Ctrl-C as the worker does), so here the signal unwinds the drive, whose
+    ``finally`` kills its SUMO, and then the worker exits. Between drives it exits at once."""
+    global _in_drive
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    _in_drive = True
+    try:
+        return _simulate(job)
+    except _Stopped:
+        os._exit(128 + signal.SIGTERM)
+    finally:
+        _in_drive = False
+
+
 def _default_workers(n: int) -> int:
     try:
         cores = len(os.sched_getaffinity(0))
@@ -267,13 +298,6 @@ def _version() -> str:
     return __version__
 
 
-def _pool_context() -> BaseContext:
-    # fork: a worker needs no ``if __name__ == "__main__"`` guard in the caller's script, and it
-    # starts in milliseconds. Workers are all forked before the progress bar starts its thread.
-    methods = get_all_start_methods()
-    return get_context("fork" if "fork" in methods else "spawn")
-
-
 def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
     if workers == 1:
         out = []
@@ -284,28 +308,19 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[_Done]:
                 out.append(_simulate(job))
                 advance()
         return out
-    # At most one drive per worker is handed out at a time, so that on Ctrl-C (which reaches
-    # the workers too and ends their SUMO runs) no queued drive starts before the pool closes.
+    # On a signal (or a failed drive) the pool's workers are ended at once, not waited for: each
+    # one's SUMO quits as its TraCI socket closes, and the drives folder is removed by the caller.
     results: list[_Done] = []
-    todo = list(reversed(jobs))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
-        running: set[Future[_Done]] = {
-            pool.submit(_simulate, todo.pop()) for _ in range(min(workers, len(todo)))
-        }
-        try:
-            with progress_bar(
-                len(jobs), label="route drives", unit="drives", per_minute=True, enabled=progress
-            ) as advance:
-                while running:
-                    finished, running = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        results.append(fut.result())
-                        advance()
-                        if todo:
-                            running.add(pool.submit(_simulate, todo.pop()))
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
+    with worker_pool(workers) as pool:
+        # submitted before the progress bar starts its thread: forked workers start from a
+        # process without it
+        futures = [pool.submit(_simulate_in_worker, job) for job in jobs]
+        with progress_bar(
+            len(jobs), label="route drives", unit="drives", per_minute=True, enabled=progress
+        ) as advance:
+            for fut in as_completed(futures):
+                results.append(fut.result())
+                advance()
     return results
 
 
