@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from hevmpc.cycles.cycle import Cycle
 from hevmpc.learn.dataset import samples_frame
 from hevmpc.policies.features import feature_matrix, paper_features
 
@@ -67,12 +68,13 @@ def smooth_dataset(
 
 
 def ecms_dataset(
-    cycles: Sequence[str],
+    cycles: Sequence[str | Cycle],
     soc0s: Sequence[float],
     horizon: int,
     features: Sequence[str] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """ECMS runs of each standard cycle from each initial SOC, one drive per (cycle, SOC0)."""
+    """ECMS runs of each cycle (a standard cycle's name or a Cycle) from each initial SOC, one
+    drive per (cycle, SOC0)."""
     from hevmpc.cycles.standard import standard_cycle
     from hevmpc.policies.ecms import EcmsPolicy
     from hevmpc.sim.simulator import preview_windows, simulate
@@ -82,8 +84,9 @@ def ecms_dataset(
     names = list(features or paper_features(horizon))
     policy = EcmsPolicy(vehicle)
     frames = []
-    for name in cycles:
-        cycle = standard_cycle(name)
+    for given in cycles:
+        cycle = standard_cycle(given) if isinstance(given, str) else given
+        name = cycle.name
         demand = vehicle.demand(cycle)
         windows = preview_windows(demand, horizon)
         traction = demand.moving & (demand.demand_torque_nm > 0)
@@ -114,7 +117,11 @@ def ecms_dataset(
     meta = {
         "features": names,
         "horizon": horizon,
-        "config": {"generator": "ecms_dataset", "cycles": list(cycles), "soc0": list(soc0s)},
+        "config": {
+            "generator": "ecms_dataset",
+            "cycles": [c if isinstance(c, str) else c.name for c in cycles],
+            "soc0": list(soc0s),
+        },
         "vehicle": {"name": "default"},
     }
     return pd.concat(frames, ignore_index=True), meta
