@@ -165,6 +165,7 @@ def simulate(
     from hevmpc.policies import make_policy
     from hevmpc.sim.simulator import simulate as run
     from hevmpc.vehicle.registry import resolve_vehicle
+    from hevmpc.vehicle.vehicle import Vehicle
 
     check_output_dir(out, force=force)
     for flag, given, takers in (
@@ -198,6 +199,15 @@ def simulate(
         options["settings"] = getattr(calibration, strategy)
     if strategy == "nmpc":
         options["allow_other_vehicle"] = force  # SPEC: --force accepts a lambda made for another vehicle
+        if lambda_file is None and veh.content_hash != Vehicle.default().content_hash and not force:
+            from hevmpc.dp.study import vehicle_lambda
+
+            # a vehicle other than the default one needs its own lambda: derived (and cached)
+            options["equivalence_factor"] = vehicle_lambda(veh)
+            if not quiet:
+                typer.echo(
+                    "nmpc: lambda derived for this vehicle (DP co-state, default route's trained drives)"
+                )
     if strategy in {"nmpc", "dnn"}:
         options["horizon"] = horizon
     if strategy == "dp":

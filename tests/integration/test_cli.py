@@ -135,3 +135,49 @@ def test_vehicle_list_and_vehicle_by_name(tmp_path):
         )
     )
     assert "unknown vehicle 'warp'" in line
+
+
+def test_nmpc_on_a_changed_vehicle_derives_its_own_lambda(tmp_path, monkeypatch, capsys):
+    """The packaged lambda is the default vehicle's: simulate derives one for another vehicle
+    (on stand-in drives here) and says so; --force takes the default one instead."""
+    import json
+    import re
+    from importlib import resources
+
+    from tests.conftest import urban_cycle
+
+    from hevmpc.cli import main
+    from hevmpc.cycles.route import builtin
+
+    text = resources.files("hevmpc.vehicle").joinpath("default_vehicle.toml").read_text()
+    heavier = tmp_path / "heavier.toml"
+    heavier.write_text(re.sub(r"(?m)^mass_kg = ([0-9.]+)", lambda m: f"mass_kg = {1.1 * float(m[1])}", text))
+    monkeypatch.setenv("HEVMPC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(builtin, "builtin_trained_drives", lambda: [urban_cycle(225, 14.0, "a")])
+    csv = tmp_path / "c.csv"
+    csv.write_text(urban_cycle(150, 12.0, "c").to_csv_text())
+    args = [
+        "simulate",
+        "--cycle",
+        str(csv),
+        "--strategy",
+        "nmpc",
+        "--vehicle",
+        str(heavier),
+        "--horizon",
+        "3",
+    ]
+    with pytest.raises(SystemExit) as done:
+        main([*args, "--out", str(tmp_path / "own")])
+    assert done.value.code in (0, None)
+    assert "lambda derived for this vehicle" in capsys.readouterr().out
+    own = json.loads((tmp_path / "own" / "summary.json").read_text())["policy"]
+    assert own["lambda_origin"] == "given"
+    from hevmpc.vehicle.vehicle import Vehicle
+
+    assert own["lambda"]["source"]["vehicle_sha256"] == Vehicle.from_file(heavier).content_hash
+    with pytest.raises(SystemExit) as done:
+        main([*args, "--force", "--out", str(tmp_path / "forced")])
+    assert done.value.code in (0, None)
+    forced = json.loads((tmp_path / "forced" / "summary.json").read_text())["policy"]
+    assert forced["lambda_origin"] == "default_lambda.json" and forced["lambda"] != own["lambda"]
