@@ -103,7 +103,8 @@ def test_same_seed_gives_byte_identical_files(route: Route, drive_dir: Path, tmp
     files = _files(again.to_dir(tmp_path / "again"))
     first = _files(drive_dir)
     assert sorted(files) == sorted(first)
-    assert {"drives.json", "drives.png", "drive_000.csv", "drive_005.csv"} <= set(files)
+    assert {"drives.json", "drive_000.csv", "drive_005.csv"} <= set(files)
+    assert "drives.png" not in files  # saving draws nothing: the figure is the caller's
     for name, content in first.items():
         assert files[name] == content, name
 
@@ -170,7 +171,10 @@ def test_drives_json_holds_the_spec_fields(route: Route, drive_dir: Path) -> Non
         assert {"traffic", "driver", "set", "length_m", "duration_s", "stops", "redraws"} <= set(info)
         assert {"time_of_day_h", "demand_factor", "signal_offsets_s", "ego_depart_s"} <= set(info["traffic"])
         assert set(info["driver"]) == {"speed_factor", "accel_mps2", "decel_mps2", "sigma", "tau_s"}
-    assert (drive_dir / "drives.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from hevmpc.cycles.route.figure import plot_drives
+
+    figure = plot_drives(DriveSet.from_dir(drive_dir), drive_dir.parent / "drives.png")
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_files_are_cycle_csvs_and_read_back(drive_set: DriveSet, drive_dir: Path) -> None:

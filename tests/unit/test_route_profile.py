@@ -7,7 +7,8 @@ import pytest
 
 from hevmpc.cycles.cycle import MAX_ACCEL_MPS2, Cycle
 from hevmpc.cycles.route import average_profile, load_route
-from hevmpc.cycles.route.drives import distance_m, drive_sets, speed_by_distance
+from hevmpc.cycles.route.drives import drive_sets
+from hevmpc.cycles.route.statistics import distance_m, speed_by_distance
 from hevmpc.cycles.route.variation import (
     EGO_EMERGENCY_DECEL_MPS2,
     HOURLY_DEMAND_FRACTION,

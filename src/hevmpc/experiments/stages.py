@@ -34,6 +34,8 @@ DATASET_DIR = "dataset"
 
 def _drives(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.cycles.route import average_profile, generate_drives, load_route
+    from hevmpc.cycles.route.drives import FIGURE_FILE
+    from hevmpc.cycles.route.figure import plot_drives
 
     c = ctx.config.drives
     drive_set = generate_drives(
@@ -44,6 +46,7 @@ def _drives(ctx: StageContext) -> dict[str, Any]:
         progress=progress_enabled(ctx.quiet),
     )
     drive_set.to_dir(ctx.out_dir / DRIVES_DIR)
+    plot_drives(drive_set, ctx.out_dir / DRIVES_DIR / FIGURE_FILE)
     average = average_profile(drive_set.trained)
     average.to_csv(ctx.out_dir / AVERAGE_CSV)
     return {

@@ -9,8 +9,9 @@ average drive (``average_profile``), built-in drives by name, and the ``hevmpc r
 
 from hevmpc.cycles.route.builtin import builtin_drive, list_builtin_drives
 from hevmpc.cycles.route.cli import route_app
-from hevmpc.cycles.route.drives import DriveSet, average_profile, generate_drives
+from hevmpc.cycles.route.drives import DriveSet, generate_drives
 from hevmpc.cycles.route.model import DEFAULT_ROUTE, Route, Segment, Signal, Traffic, load_route
+from hevmpc.cycles.route.statistics import average_profile
 from hevmpc.cycles.route.sumo_tools import SumoError, SumoNotFoundError
 
 __all__ = [

@@ -21,8 +21,9 @@ from importlib import resources
 from pathlib import Path
 
 from hevmpc.cycles.cycle import Cycle
-from hevmpc.cycles.route.drives import DriveSet, average_profile, generate_drives
+from hevmpc.cycles.route.drives import DriveSet, generate_drives
 from hevmpc.cycles.route.model import DEFAULT_ROUTE, load_route
+from hevmpc.cycles.route.statistics import average_profile
 from hevmpc.cycles.route.variation import TRAINED, UNTRAINED
 from hevmpc.errors import InputError
 

@@ -8,7 +8,13 @@ from typing import Annotated
 
 import typer
 
-from hevmpc.cycles.route.drives import DEFAULT_N_DRIVES, DEFAULT_UNTRAINED_FRACTION, generate_drives
+from hevmpc.cycles.route.drives import (
+    DEFAULT_N_DRIVES,
+    DEFAULT_UNTRAINED_FRACTION,
+    FIGURE_FILE,
+    generate_drives,
+)
+from hevmpc.cycles.route.figure import plot_drives
 from hevmpc.cycles.route.model import DEFAULT_ROUTE, load_route
 from hevmpc.outputs import atomic_output_dir, check_output_dir
 
@@ -51,6 +57,7 @@ def drives_command(
             the_route, n, seed, untrained_fraction=DEFAULT_UNTRAINED_FRACTION, progress=show_progress
         )
         drive_set.to_dir(tmp)
+        plot_drives(drive_set, tmp / FIGURE_FILE)
     if not quiet:
         redrawn = sum(len(i["redraws"]) for i in drive_set.info)
         n_trained = len(drive_set.trained)

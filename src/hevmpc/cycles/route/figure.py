@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hevmpc.cycles.route.statistics import BAND_SIGMA, distance_grid, speed_by_distance, trained_band
+
 if TYPE_CHECKING:
     from hevmpc.cycles.route.drives import DriveSet
 
@@ -21,8 +23,6 @@ def plot_drives(drive_set: DriveSet, path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hevmpc.cycles.route.drives import BAND_SIGMA, distance_grid, speed_by_distance, trained_band
 
     trained, untrained = drive_set.trained, drive_set.untrained
     route = drive_set.route
