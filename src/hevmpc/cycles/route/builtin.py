@@ -40,6 +40,7 @@ _SOURCE_MODULES = (
     "simulation.py",
     "variation.py",
     "drives.py",
+    "statistics.py",
     "default_route.toml",
 )
 
