@@ -20,7 +20,7 @@ import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +29,9 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.vehicle.components import BatteryTables, EngineMap, FloatArray, MotorMap
 from hevmpc.vehicle.equations import road_load_force_n, shaft_torque_nm
 from hevmpc.vehicle.params import VehicleParams, load_vehicle
+
+if TYPE_CHECKING:
+    from hevmpc.vehicle.control_model import ControlModel
 
 KPH_TO_MPS = 1.0 / 3.6
 
@@ -114,8 +117,9 @@ class Vehicle:
         return self.params.sample_time_s
 
     @cached_property
-    def control_model(self):  # -> ControlModel (import cycle avoided)
-        from hevmpc.vehicle.control_model import fit_control_model
+    def control_model(self) -> ControlModel:
+        """The control-oriented model (paper Eq. 2) fitted to this vehicle's maps, once."""
+        from hevmpc.vehicle.control_model import fit_control_model  # it reads a Vehicle: imported late
 
         return fit_control_model(self)
 
