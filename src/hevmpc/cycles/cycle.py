@@ -58,10 +58,12 @@ class Cycle:
 
     @property
     def time_s(self) -> FloatArray:
+        """Time of each sample in s, from 0 s: ``k * sample_time_s``."""
         return np.arange(len(self.speed_mps), dtype=float) * self.sample_time_s
 
     @property
     def n_points(self) -> int:
+        """Number of samples, one more than ``n_steps``."""
         return len(self.speed_mps)
 
     @property
@@ -71,6 +73,7 @@ class Cycle:
 
     @property
     def duration_s(self) -> float:
+        """Length of the trace in s: ``n_steps * sample_time_s``."""
         return self.n_steps * self.sample_time_s
 
     @property
@@ -135,6 +138,7 @@ class Cycle:
     def from_csv(
         cls, path: str | Path, *, name: str | None = None, sample_time_s: float = DEFAULT_SAMPLE_TIME_S
     ) -> Cycle:
+        """Read a cycle file (SPEC: Drive-cycle files); the name defaults to the file's stem."""
         path = Path(path)
         try:
             text = path.read_text(encoding="utf-8-sig")
@@ -146,6 +150,7 @@ class Cycle:
     def from_csv_text(
         cls, text: str, *, label: str, name: str, sample_time_s: float = DEFAULT_SAMPLE_TIME_S
     ) -> Cycle:
+        """Parse the text of a cycle file, naming ``label`` in every error; speed is converted to m/s."""
         text = text.lstrip("\ufeff")
         lines = [row for row in csv.reader(io.StringIO(text))]
         rows = [(i + 1, r) for i, r in enumerate(lines) if r and any(c.strip() for c in r)]
@@ -199,12 +204,14 @@ class Cycle:
         Path(path).write_text(self.to_csv_text())
 
     def to_csv_text(self) -> str:
+        """The text ``to_csv`` writes: a ``time_s,speed_mps,grade_pct`` header and one row a sample."""
         lines = ["time_s,speed_mps,grade_pct"]
         for t, v, g in zip(self.time_s, self.speed_mps, self.grade_pct, strict=True):
             lines.append(f"{t:.10g},{v:.10g},{g:.10g}")
         return "\n".join(lines) + "\n"
 
     def describe(self) -> dict[str, object]:
+        """Name, duration (s), distance (km, rounded to 4 decimals) and source: one row of a listing."""
         return {
             "name": self.name,
             "duration_s": self.duration_s,

@@ -46,6 +46,7 @@ _SOURCE_MODULES = (
 
 
 def cache_root() -> Path:
+    """Folder of the built-in drive sets: ``route-drives`` in ``$HEVMPC_CACHE_DIR`` or ``~/.cache/hevmpc``."""
     env = os.environ.get(CACHE_ENV)
     base = Path(env) if env else Path.home() / ".cache" / "hevmpc"
     return base / CACHE_SUBDIR

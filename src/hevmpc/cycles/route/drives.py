@@ -61,6 +61,7 @@ MAX_WORKERS = 8
 
 
 def drive_file(index: int) -> str:
+    """File name of a drive in a drive-set folder: ``drive_NNN.csv``, NNN the drive's index."""
     return f"drive_{index:03d}.csv"
 
 
@@ -77,17 +78,21 @@ class DriveSet:
     """SUMO version, step length and hevmpc version that made the drives."""
 
     def by_set(self, drive_set: str) -> list[Cycle]:
+        """The drives of one set, ``"trained"`` or ``"untrained"``, in order."""
         return [c for c, i in zip(self.drives, self.info, strict=True) if i["set"] == drive_set]
 
     @property
     def trained(self) -> list[Cycle]:
+        """The drives of the trained set, in order."""
         return self.by_set(TRAINED)
 
     @property
     def untrained(self) -> list[Cycle]:
+        """The drives of the untrained set, in order."""
         return self.by_set(UNTRAINED)
 
     def to_json(self) -> dict[str, object]:
+        """The content of ``drives.json``: format, route, seed, band, generator and each drive's info."""
         return {
             "format": FORMAT,
             "route": self.route.model_dump(),

@@ -86,10 +86,12 @@ class Signal(_Frozen):
 
     @property
     def route_green_s(self) -> float:
+        """Green time of the route's direction in s: its share of the cycle less the amber."""
         return self.green_split * self.cycle_s - YELLOW_S
 
     @property
     def cross_green_s(self) -> float:
+        """Green time of the cross street in s: the rest of the cycle less its amber and two all-red."""
         return (1.0 - self.green_split) * self.cycle_s - YELLOW_S - 2.0 * ALL_RED_S
 
 
@@ -144,6 +146,7 @@ class Route(_Frozen):
 
     @cached_property
     def length_m(self) -> float:
+        """Length of the route in m, the sum of its segments' lengths."""
         return float(sum(s.length_m for s in self.segments))
 
     @cached_property
@@ -159,6 +162,7 @@ class Route(_Frozen):
 
     @property
     def n_signals(self) -> int:
+        """Number of signalised intersections along the route."""
         return sum(1 for s in self.segments if s.signal is not None)
 
     def grade_at(self, distance_m: np.ndarray) -> np.ndarray:
@@ -168,6 +172,7 @@ class Route(_Frozen):
         return grades[np.clip(idx, 0, len(self.segments) - 1)]
 
     def speed_limit_at(self, distance_m: np.ndarray) -> np.ndarray:
+        """Speed limit in km/h of the segment at each distance from the start (the last one past the end)."""
         idx = np.searchsorted(self.segment_starts_m, np.asarray(distance_m, dtype=float), side="right") - 1
         limits = np.array([s.speed_limit_kph for s in self.segments])
         return limits[np.clip(idx, 0, len(self.segments) - 1)]

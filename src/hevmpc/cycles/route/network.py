@@ -46,10 +46,12 @@ the cross phase; ``NEVER`` for turns from the cross street, which no vehicle of 
 
 
 def edge_id(segment: int) -> str:
+    """SUMO id of the arterial edge of segment ``segment`` (counted from 0)."""
     return f"a{segment}"
 
 
 def node_id(index: int) -> str:
+    """SUMO id of arterial junction ``index``: node 0 starts the route, node k ends segment k - 1."""
     return f"n{index}"
 
 

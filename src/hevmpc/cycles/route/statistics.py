@@ -36,6 +36,7 @@ def speed_by_distance(cycle: Cycle, grid_m: np.ndarray, length_m: float | None =
 
 
 def distance_grid(length_m: float, spacing_m: float = DISTANCE_GRID_M) -> np.ndarray:
+    """Distances in m from 0 every ``spacing_m``, ending with ``length_m`` itself."""
     grid = np.arange(0.0, length_m, spacing_m)
     return np.append(grid, length_m)
 

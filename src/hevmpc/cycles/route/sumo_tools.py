@@ -30,6 +30,8 @@ class SumoNotFoundError(InputError):
 
 @dataclass(frozen=True)
 class SumoTools:
+    """Paths of one SUMO install: its home, the ``sumo`` and ``netconvert`` binaries, the ``tools`` folder."""
+
     home: Path
     sumo: Path
     netconvert: Path
@@ -37,6 +39,7 @@ class SumoTools:
 
     @property
     def version(self) -> str:
+        """First line of ``sumo --version`` without its ``Eclipse SUMO sumo`` prefix (cached per binary)."""
         return _sumo_version(str(self.sumo))
 
 

@@ -45,21 +45,27 @@ BACKGROUND_DRIVER = {
 
 @dataclass(frozen=True)
 class Uniform:
+    """A uniform distribution on ``[low, high]``."""
+
     low: float
     high: float
 
     def draw(self, rng: np.random.Generator) -> float:
+        """One draw from ``rng``."""
         return float(rng.uniform(self.low, self.high))
 
 
 @dataclass(frozen=True)
 class ClippedNormal:
+    """A normal distribution whose draws are clipped to ``[low, high]``."""
+
     mean: float
     sd: float
     low: float
     high: float
 
     def draw(self, rng: np.random.Generator) -> float:
+        """One draw from ``rng``, clipped to the bounds."""
         return float(np.clip(rng.normal(self.mean, self.sd), self.low, self.high))
 
 
@@ -80,6 +86,8 @@ class DriverModel:
 
 @dataclass(frozen=True)
 class Scenario:
+    """What one kind of drive is drawn from (departure time, demand, driver) and the set it belongs to."""
+
     name: str
     drive_set: str
     description: str
@@ -171,6 +179,7 @@ class DriveSettings:
     tau_s: float
 
     def traffic(self) -> dict[str, object]:
+        """The drive's traffic conditions and SUMO seed, floats rounded to 4 decimals, for ``drives.json``."""
         keys = (
             "time_of_day_h",
             "demand_factor",
@@ -184,6 +193,7 @@ class DriveSettings:
         return {k: _rounded(d[k]) for k in keys}
 
     def driver(self) -> dict[str, float]:
+        """The ego driver's Krauss parameters rounded to 4 decimals, for ``drives.json``."""
         keys = ("speed_factor", "accel_mps2", "decel_mps2", "sigma", "tau_s")
         return {k: round(float(getattr(self, k)), 4) for k in keys}
 
