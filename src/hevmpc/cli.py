@@ -133,8 +133,8 @@ def simulate(
         Path | None,
         typer.Option(
             "--strategies-config",
-            help="Strategy settings (TOML, tables rule, ecms, aecms) merged over the shipped "
-            "default_strategies.toml: only the keys it changes (rule, ecms, aecms).",
+            help="Strategy settings for rule, ecms and aecms: a TOML file with only the keys it "
+            "changes (tables rule, ecms, aecms), merged over the shipped default_strategies.toml.",
         ),
     ] = None,
     ecms_factor: Annotated[

@@ -1,4 +1,5 @@
-"""`hevmpc collect`: NMPC-labelled dataset of the default study, or of a collection file."""
+"""`hevmpc collect`: NMPC-labelled dataset of the default study, of a collection file, or of a
+folder of drives (``--drives``), with the default study's, the file's or ``--vehicle``'s vehicle."""
 
 from __future__ import annotations
 
@@ -25,9 +26,14 @@ class DriveSource(BaseModel):
 
 
 class CollectFile(BaseModel):
+    """A collection file: what to collect on, how, and with which vehicle."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    drives: DriveSource
+    vehicle: str | None = None
+    """Built-in vehicle name or vehicle file (``--vehicle`` overrides it); default: paper."""
+    drives: DriveSource | None = None
+    """The drives; may be left out when ``--drives`` gives them."""
     collect: dict[str, object]
 
 
@@ -39,7 +45,7 @@ def _from_file(path: Path):
         config = CollectionConfig.model_validate(data.collect)
     except ValidationError as exc:
         raise InputError(f"{path}: collect.{describe_validation_error(exc)}") from None
-    return data.drives, config
+    return data.drives, config, data.vehicle
 
 
 def _default():
@@ -55,14 +61,58 @@ def _default():
     )
     c = study.collect
     config = CollectionConfig(soc0=c.soc0, min_samples=c.min_samples, horizon=study.nmpc.horizon, seed=c.seed)
-    return source, config
+    return source, config, study.vehicle
 
 
-def _drives(source: DriveSource, progress: bool):
+def _at_sample_time(cycle, sample_time_s: float):
+    """``cycle`` on the vehicle's sample time (route drives are written at 1 s)."""
+    from hevmpc.cycles.cycle import Cycle
+
+    if abs(cycle.sample_time_s - sample_time_s) <= 1e-12:
+        return cycle
+    return Cycle.from_arrays(
+        cycle.name,
+        cycle.time_s,
+        cycle.speed_mps,
+        cycle.grade_pct,
+        sample_time_s=sample_time_s,
+        source=cycle.source,
+        metadata=cycle.metadata,
+    )
+
+
+def _drives_from_dir(folder: Path, sample_time_s: float):
+    """The drives of ``--drives``: a ``route drives`` folder's trained drives (with a line that
+    says so), or every cycle CSV of a folder, by file name."""
+    from hevmpc.cycles.cycle import Cycle
+    from hevmpc.cycles.route.drives import DRIVES_FILE, DriveSet
+
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder (--drives takes a folder of cycle CSVs or of route drives)")
+    if (folder / DRIVES_FILE).exists():
+        drive_set = DriveSet.from_dir(folder)
+        trained = drive_set.trained
+        if not trained:
+            raise InputError(f"{folder}: none of its route drives is in the trained set")
+        note = (
+            f"{folder}: route drives: collecting on its {len(trained)} trained drives of "
+            f"{len(drive_set.drives)} (the untrained ones are left for evaluation)"
+        )
+        return [_at_sample_time(c, sample_time_s) for c in trained], note
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".csv")
+    if not files:
+        raise InputError(f"{folder}: no cycle files (*.csv) and no {DRIVES_FILE}")
+    return [Cycle.from_csv(p, sample_time_s=sample_time_s) for p in files], None
+
+
+def _drives(source: DriveSource, progress: bool, sample_time_s: float):
     from hevmpc.cycles.registry import resolve_cycle
 
     if source.cycles:
-        return [resolve_cycle(name) for name in source.cycles]
+        return [
+            _at_sample_time(resolve_cycle(n, sample_time_s=sample_time_s), sample_time_s)
+            for n in source.cycles
+        ]
     if source.route is None or source.n_drives is None or source.seed is None:
         raise InputError("collect: [drives] needs `cycles`, or `route`, `n_drives` and `seed`")
     from hevmpc.cycles.route import generate_drives, load_route
@@ -72,13 +122,30 @@ def _drives(source: DriveSource, progress: bool):
     drive_set = generate_drives(
         load_route(source.route), source.n_drives, source.seed, untrained_fraction=fraction, progress=progress
     )
-    return drive_set.trained
+    return [_at_sample_time(c, sample_time_s) for c in drive_set.trained]
 
 
 def collect_command(
     out: Annotated[Path, typer.Option("--out", help="Dataset folder to create.")],
     config: Annotated[
-        Path | None, typer.Option("--config", help="Collection file (TOML, tables drives and collect).")
+        Path | None,
+        typer.Option("--config", help="Collection file (TOML, tables drives and collect, key vehicle)."),
+    ] = None,
+    drives_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--drives",
+            help="Folder of cycle CSVs, or of hevmpc route drives (with drives.json: its trained "
+            "drives only): the drives, instead of the default study's or the file's.",
+        ),
+    ] = None,
+    vehicle: Annotated[
+        str | None,
+        typer.Option(
+            "--vehicle",
+            help="Built-in vehicle name (hevmpc vehicle list) or vehicle file (TOML): the NMPC's and "
+            "the demand's; default: the file's vehicle key, else paper.",
+        ),
     ] = None,
     workers: Annotated[int, typer.Option("--workers", help="Local worker processes.")] = 2,
     scheduler: Annotated[
@@ -95,24 +162,37 @@ def collect_command(
     from hevmpc.data.collect import collect, describe_partial
     from hevmpc.interrupts import Interrupted
     from hevmpc.progress import progress_enabled
+    from hevmpc.vehicle.registry import resolve_vehicle
 
     if workers < 1:
         raise InputError(f"--workers {workers}: must be at least 1")
-    if out.exists():
-        if not force:
-            raise InputError(f"{out}: output folder exists (use --force to replace it)")
-        shutil.rmtree(out)
-    source, collection = _from_file(config) if config else _default()
+    if out.exists() and not force:
+        raise InputError(f"{out}: output folder exists (use --force to replace it)")
+    source, collection, file_vehicle = _from_file(config) if config else _default()
+    veh = resolve_vehicle(vehicle if vehicle is not None else file_vehicle)
     progress = progress_enabled(quiet)
-    drives = _drives(source, progress)
+    if drives_dir is not None:
+        drives, note = _drives_from_dir(drives_dir, veh.sample_time_s)
+        if note and not quiet:
+            typer.echo(note)
+    elif source is None:
+        raise InputError(f"{config}: no drives table (or give --drives DIR)")
+    else:
+        drives = _drives(source, progress, veh.sample_time_s)
+    if out.exists():  # --force, and the inputs are good: the old dataset goes only now
+        shutil.rmtree(out)
     try:
-        meta = collect(drives, collection, out, workers=workers, scheduler=scheduler, progress=progress)
+        meta = collect(
+            drives, collection, out, vehicle=veh, workers=workers, scheduler=scheduler, progress=progress
+        )
     except Interrupted as exc:
         kept = describe_partial(out)
         if kept is not None:
             exc.add_note(kept)
         raise
     if not quiet:
+        derived = f" (NMPC lambda {meta['lambda']})" if meta["lambda"].startswith("derived") else ""
         typer.echo(
-            f"{meta['samples']} samples ({meta['trainable']} trainable) from {len(drives)} drives -> {out}"
+            f"{meta['samples']} samples ({meta['trainable']} trainable) from {len(drives)} drives "
+            f"with vehicle {meta['vehicle']['name']!r}{derived} -> {out}"
         )

@@ -17,6 +17,13 @@ parts written so far.
 Parallel: local worker processes, or a Dask distributed cluster (``scheduler`` address). Episodes
 are deterministic (the NMPC has no randomness); the seed's ``SeedSequence`` only draws the extra
 initial SOCs needed to reach ``min_samples``, so either backend gives the same samples.
+
+The vehicle (default: the default vehicle) is the NMPC's and the drives' demand; it belongs to the
+collection's identity (its content hash), so a rerun with another vehicle does not resume. The
+NMPC's lambda is resolved once, before any episode: the configured lambda file (refused if made
+for another vehicle), else the packaged default study's for the default vehicle, else one derived
+for this vehicle (``hevmpc.dp.study.vehicle_lambda``, cached). ``dataset.json`` records the
+vehicle's name and content hash and where the lambda came from.
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.interrupts import worker_pool
 from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.equivalence import EquivalenceFactor
+from hevmpc.vehicle.vehicle import Vehicle
 
 PARTIAL_SUFFIX = ".partial"
 CONFIG_FILE = "collection.json"
@@ -117,15 +126,27 @@ class _Recorder(Policy):
         return Decision(step.u, step.fallback)
 
 
-def run_episode(episode: Episode, config: CollectionConfig) -> pd.DataFrame:
-    """One drive from one initial SOC with the NMPC in the loop; its samples as a frame."""
+def run_episode(
+    episode: Episode,
+    config: CollectionConfig,
+    vehicle: Vehicle | None = None,
+    equivalence_factor: EquivalenceFactor | None = None,
+) -> pd.DataFrame:
+    """One drive from one initial SOC with the NMPC in the loop; its samples as a frame.
+
+    ``vehicle`` defaults to the default vehicle; ``equivalence_factor`` (the NMPC's lambda) to
+    the one ``config.lambda_file`` or the package gives (``NmpcPolicy``)."""
     from hevmpc.learn.dataset import samples_frame
     from hevmpc.policies.nmpc import NmpcPolicy
     from hevmpc.sim.simulator import simulate
-    from hevmpc.vehicle.vehicle import Vehicle
 
     features = config.features or default_features(config.horizon)
-    nmpc = NmpcPolicy(Vehicle.default(), horizon=config.horizon, lambda_file=config.lambda_file)
+    nmpc = NmpcPolicy(
+        vehicle or Vehicle.default(),
+        horizon=config.horizon,
+        lambda_file=config.lambda_file,
+        equivalence_factor=equivalence_factor,
+    )
     recorder = _Recorder(nmpc, features)
     simulate(episode.drive, recorder, soc0=episode.soc0, horizon=config.horizon)
     rows = recorder.rows
@@ -144,14 +165,21 @@ def run_episode(episode: Episode, config: CollectionConfig) -> pd.DataFrame:
     return frame
 
 
-def plan_episodes(drives: Sequence[Cycle], config: CollectionConfig) -> list[Episode]:
+def plan_episodes(
+    drives: Sequence[Cycle], config: CollectionConfig, vehicle: Vehicle | None = None
+) -> list[Episode]:
     """Every drive from every ``soc0``, then from extra drawn SOCs until ``min_samples`` is
-    reached (counting the steps with positive demand, the ones that become samples)."""
-    from hevmpc.vehicle.vehicle import Vehicle
-
+    reached (counting the steps with positive demand of ``vehicle``, default the default
+    vehicle: the steps that become samples)."""
     if not drives:
         raise InputError("collect: no drives to collect on")
-    vehicle = Vehicle.default()
+    vehicle = vehicle or Vehicle.default()
+    for d in drives:
+        if abs(d.sample_time_s - vehicle.sample_time_s) > 1e-12:
+            raise InputError(
+                f"collect: drive {d.name!r} has sample time {d.sample_time_s:g} s, the vehicle "
+                f"{vehicle.params.name!r} {vehicle.sample_time_s:g} s"
+            )
     per_drive = [int(np.sum(vehicle.demand(d).demand_torque_nm > 0)) for d in drives]
     if sum(per_drive) == 0:
         raise InputError("collect: the drives never demand positive torque")
@@ -216,22 +244,45 @@ def _open_partial(partial: Path, identity: dict[str, Any]) -> None:
         stale.unlink()
 
 
+def nmpc_lambda(vehicle: Vehicle, lambda_file: str | None) -> tuple[EquivalenceFactor, str]:
+    """The NMPC's lambda for a collection and where it came from: ``lambda_file`` (made for this
+    vehicle), else the packaged one for the default vehicle, else one derived for this vehicle."""
+    from hevmpc.policies.nmpc import load_equivalence_factor
+
+    if lambda_file is None and vehicle.content_hash != Vehicle.default().content_hash:
+        from hevmpc.dp.study import vehicle_lambda
+
+        return vehicle_lambda(
+            vehicle
+        ), "derived for this vehicle (DP co-state, default route's trained drives)"
+    return load_equivalence_factor(vehicle, lambda_file)
+
+
+@dataclass(frozen=True)
+class _Nmpc:
+    """What every episode's NMPC is built from besides the configuration (sent to each worker)."""
+
+    vehicle: Vehicle
+    equivalence_factor: EquivalenceFactor
+
+
 def _local_results(
-    todo: list[Episode], config: CollectionConfig, workers: int
+    todo: list[Episode], config: CollectionConfig, nmpc: _Nmpc, workers: int
 ) -> Generator[tuple[int, pd.DataFrame], None, None]:
+    args = (config, nmpc.vehicle, nmpc.equivalence_factor)
     if workers <= 1:
         for e in todo:
-            yield e.index, run_episode(e, config)
+            yield e.index, run_episode(e, *args)
         return
     # closed early (an interrupt, a failed episode), the pool ends its workers at once
     with worker_pool(workers) as pool:
-        futures = {pool.submit(run_episode, e, config): e.index for e in todo}
+        futures = {pool.submit(run_episode, e, *args): e.index for e in todo}
         for future in as_completed(futures):
             yield futures[future], future.result()
 
 
 def _dask_results(
-    todo: list[Episode], config: CollectionConfig, address: str
+    todo: list[Episode], config: CollectionConfig, nmpc: _Nmpc, address: str
 ) -> Generator[tuple[int, pd.DataFrame], None, None]:
     from distributed import Client
     from distributed import as_completed as dask_completed
@@ -242,8 +293,9 @@ def _dask_results(
         raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
     futures = []
     try:
+        args = (config, nmpc.vehicle, nmpc.equivalence_factor)
         futures = [
-            client.submit(run_episode, e, config, key=f"hevmpc-episode-{e.index}", pure=False) for e in todo
+            client.submit(run_episode, e, *args, key=f"hevmpc-episode-{e.index}", pure=False) for e in todo
         ]
         index_of = {f.key: e.index for f, e in zip(futures, todo, strict=True)}
         for future in dask_completed(futures):
@@ -260,23 +312,28 @@ def collect(
     config: CollectionConfig,
     out: str | Path,
     *,
+    vehicle: Vehicle | None = None,
     workers: int = 1,
     scheduler: str | None = None,
     progress: bool = False,
     on_part: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Collect into ``out`` (which must not exist); returns the dataset's ``dataset.json``."""
+    """Collect into ``out`` (which must not exist) with ``vehicle`` (default: the default
+    vehicle); returns the dataset's ``dataset.json``."""
     from hevmpc import __version__
     from hevmpc.learn.dataset import write_dataset
     from hevmpc.progress import progress_iter
-    from hevmpc.vehicle.vehicle import Vehicle
 
     out = Path(out)
     if out.exists():
         raise InputError(f"{out}: output folder exists (use --force to replace it)")
-    episodes = plan_episodes(drives, config)
+    vehicle = vehicle or Vehicle.default()
+    episodes = plan_episodes(drives, config, vehicle)
+    factor, lambda_origin = nmpc_lambda(vehicle, config.lambda_file)
+    nmpc = _Nmpc(vehicle, factor)
     identity = {
         "config": config.model_dump(),
+        "vehicle": vehicle.content_hash,
         "drives": [d.name for d in drives],
         "drive_hash": [hashlib.sha256(np.asarray(d.speed_mps).tobytes()).hexdigest()[:16] for d in drives],
         "episodes": len(episodes),
@@ -284,7 +341,11 @@ def collect(
     partial = partial_dir(out)
     _open_partial(partial, identity)
     todo = [e for e in episodes if not (partial / _part_name(e.index)).exists()]
-    results = _dask_results(todo, config, scheduler) if scheduler else _local_results(todo, config, workers)
+    results = (
+        _dask_results(todo, config, nmpc, scheduler)
+        if scheduler
+        else _local_results(todo, config, nmpc, workers)
+    )
     # closing: whatever stops the loop ends the workers now, not when the generator is collected
     with closing(results):
         for index, frame in progress_iter(results, total=len(todo), label="collect", enabled=progress):
@@ -295,12 +356,15 @@ def collect(
     frames = [pd.read_parquet(partial / _part_name(e.index)) for e in episodes]
     samples = pd.concat(frames, ignore_index=True)
     features = config.features or default_features(config.horizon)
-    vehicle = Vehicle.default()
     meta = {
         "features": features,
         "horizon": config.horizon,
         "config": identity,
-        "vehicle": vehicle.params.model_dump(include={"name", "description", "sample_time_s"}),
+        "vehicle": {
+            **vehicle.params.model_dump(include={"name", "description", "sample_time_s"}),
+            "content_sha256": vehicle.content_hash,
+        },
+        "lambda": lambda_origin,
         "code_version": __version__,
         "samples": len(samples),
         "trainable": int((samples["status"] == "ok").sum()),
