@@ -50,6 +50,8 @@ class LambdaProfile:
 
 @dataclass(frozen=True)
 class LambdaFit:
+    """One fitted form with its fit: largest absolute residual (g per unit SOC), R^2, SOC points used."""
+
     factor: EquivalenceFactor
     residual_max_abs: float
     r2: float

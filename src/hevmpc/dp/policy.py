@@ -56,6 +56,9 @@ class DpPolicy(Policy):
         ]
 
     def decide(self, obs: Observation) -> Decision:
+        """The split minimising the one-step Bellman equation at the actual SOC against the stored
+        cost-to-go; engine only (a fallback) where no split is feasible. A step that differs from the
+        solved cycle raises ``InputError``."""
         k = obs.step
         if k >= len(self._kind) or not math.isclose(
             obs.demand_torque_nm, self._td[k], rel_tol=1e-9, abs_tol=1e-9
@@ -73,6 +76,7 @@ class DpPolicy(Policy):
         return Decision(self._split[k][index])
 
     def describe(self) -> dict[str, object]:
+        """Name, cycle, target SOC and the DP's settings without those of the lambda fit."""
         s = self.problem.settings
         return {
             "name": self.name,

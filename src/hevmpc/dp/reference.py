@@ -67,6 +67,7 @@ def reference_settings(settings: DpSettings | None = None) -> DpSettings:
 
 
 def cache_dir() -> Path:
+    """Folder of the cached references: ``dp-reference`` in ``$HEVMPC_CACHE_DIR`` or ``~/.cache/hevmpc``."""
     env = os.environ.get(CACHE_ENV)
     base = Path(env) if env else Path.home() / ".cache" / "hevmpc"
     return base / CACHE_SUBDIR
@@ -85,6 +86,7 @@ def _source_hash() -> str:
 def reference_key(
     vehicle: Vehicle, cycle: Cycle, soc0: float, soc_target: float, settings: DpSettings
 ) -> str:
+    """Cache key of a reference: a hash of the dp and vehicle sources, parameters, cycle, SOCs and grid."""
     digest = hashlib.sha256()
     digest.update(_source_hash().encode())
     digest.update(json.dumps(vehicle.params.model_dump(mode="json"), sort_keys=True).encode())

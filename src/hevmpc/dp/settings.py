@@ -19,6 +19,8 @@ FinalSocMethod = Literal["penalty", "hard"]
 
 
 class DpSettings(BaseModel):
+    """Settings of the DP: model, grid, final-SOC condition and the lambda fit (``default_dp.toml``)."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     model: DpModel = "plant"
@@ -72,11 +74,13 @@ def describe_error(exc: ValidationError) -> str:
 
 @functools.cache
 def default_dp_settings() -> DpSettings:
+    """The settings of the shipped ``default_dp.toml`` (read once)."""
     text = resources.files("hevmpc.dp").joinpath("default_dp.toml").read_text()
     return _load(text, "default_dp.toml")
 
 
 def load_dp_settings(path: str | Path) -> DpSettings:
+    """Settings from a TOML file; a bad file raises ``InputError`` naming the file and the key."""
     path = Path(path)
     try:
         text = path.read_text()

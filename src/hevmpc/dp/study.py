@@ -42,6 +42,8 @@ VEHICLE_KEY = "vehicle_sha256"
 
 @dataclass(frozen=True)
 class DpRun:
+    """One DP study of a cycle: the optimum, its replay, the lambda profile and fits, the co-state lambda."""
+
     result: DpResult
     trajectory: Trajectory
     """The DP policy replayed through the simulator on the plant."""
@@ -59,6 +61,7 @@ class DpRun:
         return self.costate if self.method == "costate" else self.fits[self.default_form].factor
 
     def summary(self) -> dict[str, Any]:
+        """The replay's summary keys, the DP's ``dp_*`` keys, replay fuel less DP fuel (kg), the lambda."""
         s = self.trajectory.summary()
         s.update(self.result.summary())
         s["dp_replay_fuel_difference_kg"] = s["fuel_kg"] - self.result.fuel_kg
@@ -74,6 +77,7 @@ class DpRun:
         return s
 
     def save(self, out_dir: str | Path, *, figures: bool = True) -> None:
+        """Write the study's folder (module docstring); ``figures=False`` leaves out the two PNGs."""
         out = Path(out_dir)
         self.trajectory.save(out)
         (out / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
