@@ -18,6 +18,8 @@ class _Section(BaseModel):
 
 
 class DrivesConfig(_Section):
+    """``[drives]``: the route drives the study generates."""
+
     route: str
     """Built-in route name or route file."""
     n_drives: int = Field(ge=2)
@@ -28,6 +30,8 @@ class DrivesConfig(_Section):
 
 
 class DpConfig(_Section):
+    """``[dp]``: the DP grid and where the NMPC's lambda comes from."""
+
     soc_points: int = Field(ge=11)
     split_points: int = Field(ge=3)
     lambda_form: Literal["quadratic", "quadratic_linear"]
@@ -38,10 +42,14 @@ class DpConfig(_Section):
 
 
 class NmpcConfig(_Section):
+    """``[nmpc]``: the prediction horizon in steps (also the preview every strategy is given)."""
+
     horizon: int = Field(ge=1, le=60)
 
 
 class CollectConfig(_Section):
+    """``[collect]``: the NMPC-labelled dataset collected on the trained drives."""
+
     soc0: list[float]
     """Initial SOCs of the closed-loop NMPC runs over the trained drives."""
     min_samples: int = Field(ge=1)
@@ -50,6 +58,8 @@ class CollectConfig(_Section):
 
 
 class TrainConfig(_Section):
+    """``[train]``: the network's inputs, training budget and seed."""
+
     features: Literal["paper", "all"]
     """The network's inputs: the paper's (SOC, previewed accelerations) or all the dataset has."""
     quick: bool
@@ -58,6 +68,8 @@ class TrainConfig(_Section):
 
 
 class EvaluateConfig(_Section):
+    """``[evaluate]``: the strategies compared, the standard cycles beside the drives, the initial SOC."""
+
     strategies: list[Literal["rule", "ecms", "aecms", "nmpc", "dnn", "dp"]]
     standard_cycles: list[str]
     soc0: float
@@ -82,6 +94,8 @@ class AblationConfig(_Section):
 
 
 class PilConfig(_Section):
+    """``[pil]``: the processor-in-the-loop stage."""
+
     enabled: bool
     """Run the processor-in-the-loop stage (needs arm-linux-gnueabihf-gcc and qemu-arm)."""
     target: Literal["host", "cortex-a9"]
@@ -93,6 +107,8 @@ class PilConfig(_Section):
 
 
 class QuickConfig(_Section):
+    """``[quick]``: the values that replace the full budget's in ``StudyConfig.quick_version``."""
+
     ablations: bool
     """Keep the ablation variants (false: none, to stay within the quick budget)."""
     n_drives: int
@@ -106,6 +122,8 @@ class QuickConfig(_Section):
 
 
 class StudyConfig(_Section):
+    """A whole study (``hevmpc run``): the vehicle and one section a stage."""
+
     vehicle: str = "paper"
     """Built-in vehicle name (``hevmpc vehicle list``) or vehicle file: every stage's vehicle."""
     drives: DrivesConfig
@@ -144,6 +162,7 @@ class StudyConfig(_Section):
 
 
 def load_study(path: str | Path | None = None) -> StudyConfig:
+    """The study of a TOML file, or of the shipped ``default_study.toml`` when no path is given."""
     if path is None:
         text = resources.files("hevmpc.experiments").joinpath("default_study.toml").read_text()
         return validate_toml(StudyConfig, text, "default_study.toml")

@@ -20,6 +20,8 @@ from hevmpc.sim.simulator import simulate
 
 @dataclass(frozen=True)
 class EvalJob:
+    """One evaluation run: a strategy on a cycle from an initial SOC, its inputs and its trace folder."""
+
     cycle: Cycle
     drive_set: str
     """``trained``, ``untrained`` or ``standard``."""
@@ -41,10 +43,12 @@ class EvalJob:
 
     @property
     def label(self) -> str:
+        """The strategy with its ablation variant, if any (``nmpc N=1``): the run's name in the results."""
         return f"{self.strategy} {self.variant}" if self.variant else self.strategy
 
 
 def policy_options(job: EvalJob) -> dict[str, object]:
+    """The ``make_policy`` options of the job's strategy (dp, nmpc and dnn need some; the rest none)."""
     if job.strategy == "dp":
         return {"cycle": job.cycle, "soc0": job.soc0}
     if job.strategy == "nmpc":
@@ -60,6 +64,7 @@ def policy_options(job: EvalJob) -> dict[str, object]:
 
 
 def run_job(job: EvalJob) -> dict[str, Any]:
+    """Simulate one job, add its DP reference if asked, write its trace (Parquet); its summary."""
     from hevmpc.vehicle.registry import resolve_vehicle
 
     vehicle = resolve_vehicle(job.vehicle)
@@ -111,4 +116,5 @@ def run_jobs(jobs: list[EvalJob], *, workers: int, progress: bool) -> list[dict[
 
 
 def write_results(path: Path, results: list[dict[str, Any]]) -> None:
+    """Write the run summaries to ``path`` as indented JSON (the study's ``results.json``)."""
     path.write_text(json.dumps(results, indent=2) + "\n")

@@ -27,6 +27,8 @@ from hevmpc.experiments.config import StudyConfig
 from hevmpc.outputs import TMP_INFIX, remove_stale, replace_dir, temporary_dir
 
 RUN_MARKER = "run.json"
+WORK_INFIX = ".work-"
+"""``OUT/stages/.NAME.work-KEY``: a stage's resumable scratch (``StageContext.work_dir``)."""
 _CODE_SUFFIXES = (".py", ".toml", ".csv", ".json", ".xml", ".c", ".h")
 
 
@@ -51,10 +53,15 @@ class StageContext:
     inputs: dict[str, Path]
     quiet: bool = False
     log: Callable[[str], None] = print
+    work_dir: Path | None = None
+    """Scratch that survives an interrupted run of this stage with this key (a resumable stage,
+    e.g. the NMPC data collection, keeps its finished parts here); removed once the stage is done."""
 
 
 @dataclass(frozen=True)
 class Stage:
+    """One stage of the pipeline: its name, the stages it reads, its part of the config, its function."""
+
     name: str
     depends: tuple[str, ...]
     settings: Callable[[StudyConfig], Any]
@@ -66,6 +73,8 @@ class Stage:
 
 @dataclass
 class StageOutcome:
+    """How a stage went: its key, whether it was reused, its run time in s (0 if reused), its summary."""
+
     name: str
     key: str
     cached: bool
@@ -74,6 +83,7 @@ class StageOutcome:
 
 
 def stage_key(stage: Stage, config: StudyConfig, upstream: dict[str, str]) -> str:
+    """The stage's cache key: a hash of its settings, its inputs' keys and the code version."""
     payload = {
         "stage": stage.name,
         "settings": stage.settings(config),
@@ -101,6 +111,7 @@ def run_stages(
     quiet: bool = False,
     log: Callable[[str], None] = print,
 ) -> list[StageOutcome]:
+    """Run the stages in order into ``OUT/stages``, reusing each whose key is unchanged; their outcomes."""
     prepare_run_dir(out)
     keys: dict[str, str] = {}
     outcomes = []
@@ -120,6 +131,10 @@ def run_stages(
         prefix = f".{stage.name}{TMP_INFIX}"
         remove_stale(out / "stages", prefix)
         tmp = temporary_dir(out / "stages", prefix)
+        work = out / "stages" / f".{stage.name}{WORK_INFIX}{key}"
+        for stale in (out / "stages").glob(f".{stage.name}{WORK_INFIX}*"):
+            if stale != work:  # scratch of another configuration: never resumed
+                shutil.rmtree(stale, ignore_errors=True)
         t0 = time.perf_counter()
         try:
             ctx = StageContext(
@@ -128,6 +143,7 @@ def run_stages(
                 inputs={name: out / "stages" / name for name in stage.depends},
                 quiet=quiet,
                 log=log,
+                work_dir=work,
             )
             summary = stage.run(ctx)
             seconds = time.perf_counter() - t0
@@ -137,6 +153,7 @@ def run_stages(
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        shutil.rmtree(work, ignore_errors=True)
         outcomes.append(StageOutcome(stage.name, key, False, seconds, summary))
         if not quiet:
             log(f"[{i}/{len(stages)}] {stage.name}: done in {seconds:.1f} s")

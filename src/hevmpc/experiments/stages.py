@@ -30,6 +30,7 @@ def _vehicle_key(config: StudyConfig) -> str:
 AVERAGE_CSV = "average_trained.csv"
 POLICY_DIR = "policy"
 DATASET_DIR = "dataset"
+DATASET_JSON = "dataset.json"
 
 
 def _drives(ctx: StageContext) -> dict[str, Any]:
@@ -105,9 +106,21 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
         seed=c.seed,
         lambda_file=str(ctx.inputs["dp"] / "lambda.json"),
     )
-    dataset = collect(
-        drives, config, ctx.out_dir / DATASET_DIR, workers=c.workers, progress=progress_enabled(ctx.quiet)
-    )
+    # collected in the stage's scratch, which an interrupted run keeps: the next run resumes there
+    scratch = (ctx.work_dir or ctx.out_dir / ".work") / DATASET_DIR
+    scratch.parent.mkdir(parents=True, exist_ok=True)
+    if (scratch / DATASET_JSON).is_file():  # collected in full by a run that stopped after it
+        dataset = json.loads((scratch / DATASET_JSON).read_text())
+    else:
+        dataset = collect(
+            drives,
+            config,
+            scratch,
+            vehicle=study_vehicle(ctx.config),
+            workers=c.workers,
+            progress=progress_enabled(ctx.quiet),
+        )
+    scratch.rename(ctx.out_dir / DATASET_DIR)
     return {"samples": dataset["samples"], "hash": dataset["hash"]}
 
 
