@@ -103,3 +103,29 @@ def test_a_study_of_another_vehicle_is_one_key_away(tmp_path):
     other = _keys(load_study().model_copy(update={"vehicle": str(heavier)}))
     assert other["drives"] == default["drives"]
     assert all(other[name] != default[name] for name in default if name != "drives")
+
+
+def test_a_stage_resumes_from_its_scratch_after_an_interrupt(tmp_path):
+    """What a stage keeps in ``work_dir`` survives an interrupted run with the same key (the
+    collection resumes there) and is removed once the stage is done."""
+    seen = []
+
+    def run(ctx):
+        ctx.work_dir.mkdir(parents=True, exist_ok=True)
+        parts = sorted(p.name for p in ctx.work_dir.iterdir())
+        seen.append(parts)
+        if not parts:
+            (ctx.work_dir / "part-0").write_text("done")
+            raise KeyboardInterrupt
+        (ctx.out_dir / "out.txt").write_text(",".join(parts))
+        return {}
+
+    stages = [Stage("collect", (), lambda c: c.collect.model_dump(), run)]
+    config = load_study()
+    with pytest.raises(KeyboardInterrupt):
+        run_stages(stages, config, tmp_path, quiet=True)
+    assert not (tmp_path / "stages" / "collect").exists()
+    run_stages(stages, config, tmp_path, quiet=True)
+    assert seen == [[], ["part-0"]]
+    assert (tmp_path / "stages" / "collect" / "out.txt").read_text() == "part-0"
+    assert not list((tmp_path / "stages").glob(".collect.work-*"))
