@@ -158,7 +158,12 @@ def test_random_input_is_refused_in_one_line_or_runs(tmp_path, vehicle_text, cyc
     except InputError as exc:
         _one_line_naming(exc, vehicle_path, cycle_path)
         return
-    trajectory = simulate(cycle, make_policy("rule", vehicle))
+    try:
+        policy = make_policy("rule", vehicle)
+    except InputError as exc:  # a valid vehicle whose SOC window the rule's thresholds do not fit
+        assert "\n" not in str(exc) and "soc" in str(exc).lower()
+        return
+    trajectory = simulate(cycle, policy)
     columns = trajectory.columns
     battery = vehicle.params.battery
     assert math.isfinite(trajectory.fuel_kg) and trajectory.fuel_kg >= 0
