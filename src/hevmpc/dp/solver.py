@@ -241,6 +241,12 @@ class DpProblem:
     """A cycle's DP, built once (tables, grids) and solved for any initial SOC."""
 
     def __init__(self, vehicle: Vehicle, cycle: Cycle, settings: DpSettings | None = None) -> None:
+        if vehicle.params.operation.mode != "paper":
+            # its step would not be the plant's (engine off, u > 1, starts): no lower bound
+            raise InputError(
+                f"vehicle {vehicle.params.name!r} is in {vehicle.params.operation.mode!r} operation: "
+                "its DP is hevmpc.dp.full (solve_full_dp, FullDpPolicy)"
+            )
         self.vehicle = vehicle
         self.cycle = cycle
         self.settings = settings or default_dp_settings()

@@ -68,9 +68,22 @@ class Observation:
 
 @dataclass(frozen=True, slots=True)
 class Decision:
+    """The strategy's request for one step: the split and, in full-hybrid operation, the engine
+    state (the plant applies what is feasible and flags the rest, ``hevmpc.vehicle.plant``)."""
+
     u: float
+    """Split Te / Td. In ``paper`` operation in [0, 1]; in ``full`` operation with the engine on
+    from max(0, 1 - Tm_max/Td) up to the engine's full load or the motor's generating and battery
+    limits, above 1 charging the battery (load-point shifting), 0 an idling engine. Ignored while
+    braking, at standstill and with the engine off (the motor then drives alone)."""
     fallback: bool = False
     """True when the strategy could not decide as designed (solver failure, input out of range)."""
+    engine_on: bool | None = None
+    """Requested engine state (``full`` operation; the ``paper`` plant ignores it: its engine runs
+    whenever the car drives). None: as the paper's operation implies, on in traction, off while
+    braking once the minimum on-time allows; False: engine off, the motor alone (u ignored); True:
+    engine on, also while braking (declutched, idling). At standstill the engine is off whatever
+    is asked."""
 
 
 class Policy(ABC):

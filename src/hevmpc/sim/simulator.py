@@ -1,7 +1,9 @@
 """The one closed-loop simulator: every strategy runs through ``simulate``.
 
 Each step: build the observation (SOC, the step's demand, and a perfect preview of the next
-``horizon`` steps), time the strategy's decision with ``perf_counter_ns``, step the plant, record.
+``horizon`` steps), time the strategy's decision with ``perf_counter_ns``, step the plant with the
+decision's split and engine state (and the engine's running time so far, which the plant's
+minimum on-time needs), record.
 The preview past the end of the cycle is padded with standstill, which is what follows a cycle.
 """
 
@@ -76,6 +78,8 @@ def simulate(
 
     n = demand.n_steps
     rows: list[tuple] = []
+    dt_s = float(vehicle.sample_time_s)
+    engine_on_time_s = 0.0  # how long the engine has run without a stop (0: off)
     policy.reset()
     for k in range(n):
         obs = Observation(
@@ -94,9 +98,10 @@ def simulate(
         t0 = perf_counter_ns()
         decision = policy.decide(obs)
         t1 = perf_counter_ns()
-        r = plant.step(drive, k, soc, decision.u)
+        r = plant.step(drive, k, soc, decision.u, decision.engine_on, engine_on_time_s)
         rows.append((soc, decision.u, (t1 - t0) / 1000.0, decision.fallback, r))
         soc = r.soc_next
+        engine_on_time_s = engine_on_time_s + dt_s if r.engine_on else 0.0
 
     columns = _columns(cycle, demand, rows)
     return Trajectory(
@@ -142,6 +147,8 @@ def _columns(cycle: Cycle, demand: DriveDemand, rows: list[tuple]) -> dict[str, 
         "override": np.fromiter((r.overridden for r in results), dtype=bool, count=n),
         "shortfall_nm": field("shortfall_nm"),
         "violation": np.fromiter((r.violation for r in results), dtype=bool, count=n),
+        "engine_on": np.fromiter((r.engine_on for r in results), dtype=bool, count=n),
+        "engine_start": np.fromiter((r.engine_started for r in results), dtype=bool, count=n),
     }
     assert tuple(columns) == TRACE_COLUMNS
     return columns

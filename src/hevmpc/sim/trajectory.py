@@ -4,7 +4,10 @@
 the step from sample k to k+1, at ``time_s`` of sample k). ``speed_mps`` is the step's mean speed
 (the mean of its two samples), ``accel_mps2`` the forward difference. ``soc`` is the value at the
 start of the step, so row k+1 follows from row k by the plant's Eq. 3 with that row's
-``battery_power_w``, ``battery_voc_v`` and ``battery_r_ohm``. Numbers are written in the shortest
+``battery_power_w``, ``battery_voc_v`` and ``battery_r_ohm``. ``engine_on`` (0 or 1) is whether
+the engine ran during the step, ``engine_start`` whether it started in it (its start fuel is in
+that row's ``fuel_rate_gps``); the summary counts them as ``engine_starts`` and ``engine_on_s``.
+Numbers are written in the shortest
 form that reads back as the same double (``238.7``, not ``238.69999999999999``), so the identities
 can be checked from the file alone.
 
@@ -61,8 +64,10 @@ TRACE_COLUMNS = (
     "override",
     "shortfall_nm",
     "violation",
+    "engine_on",
+    "engine_start",
 )
-FLAG_COLUMNS = ("fallback", "override", "violation")
+FLAG_COLUMNS = ("fallback", "override", "violation", "engine_on", "engine_start")
 J_PER_KWH = 3.6e6
 _PERCENTILE = 99
 _VOC_QUADRATURE_POINTS = 65
@@ -185,6 +190,7 @@ class Trajectory:
             "fallbacks": int(np.sum(self.columns["fallback"])),
             "constraint_violations": int(np.sum(self.columns["violation"])),
             "overrides": int(np.sum(self.columns["override"])),
+            **self._engine_summary(),
             "policy": self.policy_settings,
             "vehicle": {
                 "name": p.name,
@@ -199,6 +205,19 @@ class Trajectory:
         }
         summary.update(self.extra_summary)
         return summary
+
+    def _engine_summary(self) -> dict[str, Any]:
+        """``engine_starts``, ``engine_on_s`` and the operation (SPEC "Vehicles"); a trace saved
+        before the engine columns existed has neither figure (None)."""
+        on, start = self.columns.get("engine_on"), self.columns.get("engine_start")
+        km = self.distance_km
+        starts = int(np.sum(start)) if start is not None else None
+        return {
+            "operation": self.vehicle.params.operation.mode,
+            "engine_starts": starts,
+            "engine_starts_per_km": starts / km if starts is not None and km > 0 else None,
+            "engine_on_s": float(np.sum(on)) * self.sample_time_s if on is not None else None,
+        }
 
     def to_dataframe(self):  # -> pandas.DataFrame
         import pandas as pd
@@ -226,7 +245,8 @@ class Trajectory:
             data = np.array([[float(x) for x in row] for row in reader])
         columns = {name: data[:, i] for i, name in enumerate(header)}
         for flag in FLAG_COLUMNS:
-            columns[flag] = columns[flag].astype(bool)
+            if flag in columns:  # the engine columns are missing from older traces
+                columns[flag] = columns[flag].astype(bool)
         return cls(
             strategy=summary["strategy"],
             cycle=summary["cycle"],

@@ -15,16 +15,19 @@ import math
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
     ConfigDict,
+    SerializationInfo,
+    SerializerFunctionWrapHandler,
     Strict,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -365,6 +368,53 @@ class Economics(_Frozen):
     """Engine-to-battery efficiency at which a SOC change is charged back as fuel."""
 
 
+OperationMode = Literal["paper", "full"]
+IDLE_FUEL_RESTART_S = 10.0
+"""Argonne National Laboratory ("Idling reduction", Vehicle Technologies Office; Fact of the Week
+"Which is greener: idle, or stop and restart?"): a warm restart uses about the fuel of 10 s of
+idling."""
+DEFAULT_ENGINE_START_FUEL_G = 1.44
+"""10 s (``IDLE_FUEL_RESTART_S``) of the default engine's idle fuel, 0.1444 g/s (FC_SI95's
+extrapolated zero-torque row at 800 rpm)."""
+DEFAULT_MIN_ENGINE_ON_S = 5.0
+"""FASTSim 3's calibrated hybrid example holds the engine on at least 5 s once started."""
+
+
+class Operation(_Frozen):
+    """How the powertrain is operated (SPEC "Vehicles: paper and full-hybrid operation").
+
+    ``paper``: the paper's simplification, the engine runs whenever the car drives and
+    u = Te/Td in [0, 1] (``engine_start_fuel_g`` and ``min_engine_on_s`` have no effect).
+    ``full``: the engine is off when the motor drives alone, u = Te/Td may exceed 1 (the engine
+    charges the battery), a start costs fuel and a started engine stays on at least
+    ``min_engine_on_s`` while the car moves (docs/model.md, "Full operation")."""
+
+    mode: OperationMode = "paper"
+    engine_start_fuel_g: NonNegative = DEFAULT_ENGINE_START_FUEL_G
+    """Fuel of one engine start (``full``), charged in the step the engine starts."""
+    min_engine_on_s: NonNegative = DEFAULT_MIN_ENGINE_ON_S
+    """Least time a started engine runs before it may stop again while the car moves (``full``)."""
+    accessory_load_w: NonNegative = 0.0
+    """Electrical accessory load on the battery, W, whenever the car is on (0: the paper's)."""
+
+    @model_validator(mode="after")
+    def _check(self) -> Operation:
+        # the paper-mode plant and DP have no accessory path: a load there would be silently
+        # ignored by the DP (its lower bound would no longer hold)
+        if self.mode == "paper" and self.accessory_load_w != 0.0:
+            raise _fail(
+                "out_of_range",
+                f'accessory_load_w = {self.accessory_load_w} W needs mode = "full" '
+                "(the paper's operation has no accessory load)",
+            )
+        return self
+
+
+PAPER_OPERATION = Operation()
+"""The paper's operation with the defaults: left out of the parameters' JSON (the content hash),
+so a vehicle file without an ``[operation]`` section hashes as it did before the section existed."""
+
+
 class VehicleParams(_Frozen):
     name: str
     description: str
@@ -376,6 +426,20 @@ class VehicleParams(_Frozen):
     battery: Battery
     control_model: ControlModelSettings
     economics: Economics
+    operation: Operation = PAPER_OPERATION
+    """Paper or full-hybrid operation (optional section; default the paper's)."""
+
+    @model_serializer(mode="wrap")
+    def _without_paper_operation(
+        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
+    ) -> dict[str, Any]:
+        # JSON (what ``Vehicle.content_hash`` and the DP reference's cache key read) leaves out the
+        # paper operation with its defaults: lambdas and policies made before the section existed
+        # still match the default vehicle. Python dumps (``Vehicle.with_params``) keep it.
+        data: dict[str, Any] = handler(self)
+        if info.mode_is_json() and self.operation == PAPER_OPERATION:
+            data.pop("operation", None)
+        return data
 
     @field_validator("name")
     @classmethod

@@ -16,6 +16,28 @@ battery management do, and the paper leaves open:
 - Standstill: engine off, motor idle, no fuel, no battery power.
 - Demand beyond engine plus motor capability is not met: the shortfall is recorded and counts
   as a violation (it does not occur on the standard cycles).
+
+In this (``paper``) operation the engine counts as on whenever the car moves (the paper's B = 1),
+so ``engine_started`` marks each drive-away.
+
+Full-hybrid operation (``[operation] mode = "full"``, ``Plant._step_full``) adds the engine state
+to the request (``Decision.engine_on``) and what a real P2 hybrid does with it:
+
+- Traction, engine off: the motor drives alone (Tm = Td, no fuel, no idle). If the motor or the
+  battery cannot (torque above its limit, battery power beyond its bounds), the plant starts the
+  engine (override).
+- Traction, engine on: Te = u Td with u from max(0, 1 - Tm_max/Td) up to the engine's full load or
+  the motor's generating and battery limits; u > 1 charges the battery (load-point shifting),
+  u = 0 idles the engine on the shaft. Requests outside are clipped to the nearest feasible split.
+- Braking: the engine is declutched (no drag on the shaft: regeneration as in ``paper``). Off, it
+  burns nothing; on (asked for, or held by the minimum on-time), it idles at idle speed.
+- Standstill: engine off whatever is asked (the minimum on-time does not hold the engine on at
+  a stop), motor idle; the accessory load still drains the battery.
+- A start costs ``engine_start_fuel_g``, added to the fuel rate of the step it starts in (so the
+  trace's fuel still sums to the total). A stop before ``min_engine_on_s`` of running, while the
+  car moves, is refused: the engine stays on (override) unless the request left it to the plant
+  (``engine_on=None``).
+- The accessory load adds to the motor's electrical power in every step, standstill included.
 """
 
 from __future__ import annotations
@@ -23,12 +45,16 @@ from __future__ import annotations
 from bisect import bisect_right
 from dataclasses import dataclass
 
+import numpy as np
+
 from hevmpc.vehicle.equations import battery_current_a, battery_power_for_current
 from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
 
 SOC_TOLERANCE = 1e-9
 """Slack on the SOC bounds for floating-point rounding when a bound is met exactly."""
 TORQUE_TOLERANCE_NM = 1e-6
+TIME_TOLERANCE_S = 1e-9
+"""Slack on the minimum on-time for the rounding of summed sample times."""
 _BISECTION_STEPS = 40
 
 
@@ -61,6 +87,10 @@ class StepResult:
     overridden: bool
     shortfall_nm: float
     violation: bool
+    engine_on: bool = False
+    """The engine ran during the step (``paper``: whenever the car moves)."""
+    engine_started: bool = False
+    """The engine started in this step (it was off before); its start fuel is in ``fuel_rate_gps``."""
 
 
 class PreparedDrive:
@@ -80,6 +110,12 @@ class PreparedDrive:
         self.fuel_rows = vehicle.engine.rows_at(demand.engine_speed_radps).tolist()
         self.motor_torque_grid = vehicle.motor.torque_nm.tolist()
         self.power_rows = vehicle.motor.rows_at(demand.motor_speed_radps).tolist()
+        self.idle_speed_radps = float(vehicle.engine.idle_speed_radps)
+        self.idle_fuel_gps = interp1(
+            0.0,
+            self.engine_torque_grid,
+            vehicle.engine.rows_at(np.array([self.idle_speed_radps]))[0].tolist(),
+        )
 
 
 class Plant:
@@ -106,6 +142,11 @@ class Plant:
         )
         margin = 2.0 * max(worst_current, self.power_limit_w / min(self._voc)) * self.dt_s / self.capacity_as
         self._free_soc_range = (self.soc_lower + margin, self.soc_upper - margin)
+        op = vehicle.params.operation
+        self.full = op.mode == "full"
+        self.accessory_w = float(op.accessory_load_w)
+        self.start_fuel_g = float(op.engine_start_fuel_g)
+        self.min_on_s = float(op.min_engine_on_s)
 
     def prepare(self, demand: DriveDemand) -> PreparedDrive:
         return PreparedDrive(self.vehicle, demand)
@@ -125,8 +166,25 @@ class Plant:
         p_lo = battery_power_for_current(voc, r_lo, i_min)
         return max(p_lo, -self.power_limit_w), min(p_hi, self.power_limit_w)
 
-    def step(self, drive: PreparedDrive, k: int, soc: float, u: float) -> StepResult:
-        """Advance one sample time from ``soc`` with requested split ``u`` at step ``k``."""
+    def may_stop(self, engine_on_time_s: float) -> bool:
+        """Whether an engine that has run ``engine_on_time_s`` (0: off) may be off in the next
+        step of a moving car (``full``: the minimum on-time)."""
+        return engine_on_time_s <= 0.0 or engine_on_time_s >= self.min_on_s - TIME_TOLERANCE_S
+
+    def step(
+        self,
+        drive: PreparedDrive,
+        k: int,
+        soc: float,
+        u: float,
+        engine_on: bool | None = None,
+        engine_on_time_s: float = 0.0,
+    ) -> StepResult:
+        """Advance one sample time from ``soc`` with requested split ``u`` (and, in ``full``
+        operation, engine state ``engine_on``) at step ``k``; ``engine_on_time_s`` is how long
+        the engine has run without a stop before this step (0: it is off)."""
+        if self.full:
+            return self._step_full(drive, k, soc, u, engine_on, engine_on_time_s)
         we = drive.we[k]
         wm = drive.wm[k]
         if not drive.moving[k]:
@@ -185,7 +243,134 @@ class Plant:
             or soc_next > self.soc_upper + SOC_TOLERANCE
         )
         return StepResult(
-            u_applied, te, we, tm, wm, brake, fuel, pb, voc, r, soc_next, overridden, shortfall, violation
+            u_applied,
+            te,
+            we,
+            tm,
+            wm,
+            brake,
+            fuel,
+            pb,
+            voc,
+            r,
+            soc_next,
+            overridden,
+            shortfall,
+            violation,
+            True,
+            engine_on_time_s <= 0.0,
+        )
+
+    def _step_full(
+        self,
+        drive: PreparedDrive,
+        k: int,
+        soc: float,
+        u: float,
+        engine_on: bool | None,
+        engine_on_time_s: float,
+    ) -> StepResult:
+        """``step`` in full-hybrid operation (module docstring)."""
+        acc = self.accessory_w
+        was_on = engine_on_time_s > 0.0
+        may_stop = self.may_stop(engine_on_time_s)
+        voc = interp1(soc, self._soc, self._voc)
+        if not drive.moving[k]:
+            r = interp1(soc, self._soc, self._r_dis if acc >= 0.0 else self._r_chg)
+            soc_next = soc - battery_current_a(voc, r, acc) * self.dt_s / self.capacity_as
+            violation = soc_next < self.soc_lower - SOC_TOLERANCE
+            return StepResult(
+                0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, acc, voc, r, soc_next, False, 0.0, violation, False, False
+            )
+
+        td = drive.td[k]
+        grid = drive.motor_torque_grid
+        row = drive.power_rows[k]
+        if self._free_soc_range[0] < soc < self._free_soc_range[1]:
+            p_lo, p_hi = -self.power_limit_w, self.power_limit_w
+        else:
+            p_lo, p_hi = self.power_bounds_w(soc)
+        m_lo, m_hi = p_lo - acc, p_hi - acc  # the motor's share of the battery's power range
+        overridden = False
+        shortfall = 0.0
+        brake = 0.0
+        we = drive.we[k]
+        if td > 0:
+            on = True if engine_on is None else bool(engine_on)
+            u_req = u
+            if u_req != u_req:  # NaN request: engine only, flagged
+                overridden, on, u_req = True, True, 1.0
+            if not on:
+                pm = interp1(td, grid, row)
+                if not may_stop or td > drive.tm_max[k] + TORQUE_TOLERANCE_NM or not m_lo <= pm <= m_hi:
+                    overridden, on, u_req = True, True, 0.0  # the least engine torque that works
+            if on:
+                if u_req < 0.0:
+                    overridden, u_req = True, 0.0
+                tm_req = (1.0 - u_req) * td
+                lo = max(td - drive.te_max[k], -drive.tgen[k])
+                hi = min(td, drive.tm_max[k])
+                if lo > hi:  # beyond engine plus motor: deliver both maxima
+                    lo = hi
+                tm = min(max(tm_req, lo), hi)
+                pm = interp1(tm, grid, row)
+                if pm > m_hi:  # the battery comes first: below ``lo`` the demand goes unmet
+                    tm = self._torque_at_power(m_hi, -drive.tgen[k], tm, grid, row, keep_low=True)
+                elif pm < m_lo:
+                    tm = self._torque_at_power(m_lo, hi, tm, grid, row, keep_low=False)
+                te = min(td - tm, drive.te_max[k])
+                shortfall = td - tm - te
+                if abs(tm - tm_req) > TORQUE_TOLERANCE_NM:
+                    overridden = True
+                fuel = interp1(te, drive.engine_torque_grid, drive.fuel_rows[k])
+                u_applied = te / td
+            else:
+                tm, te, fuel, u_applied, we = td, 0.0, 0.0, 0.0, 0.0
+        else:
+            # braking: the engine is declutched; on, it idles at idle speed
+            if engine_on is None:
+                on = not may_stop
+            else:
+                on = bool(engine_on)
+                if not on and not may_stop:
+                    overridden, on = True, True
+            tm = max(td, -drive.tgen[k])
+            if interp1(tm, grid, row) < m_lo:
+                tm = self._torque_at_power(m_lo, 0.0, tm, grid, row, keep_low=False)
+            te = 0.0
+            brake = td - tm
+            fuel = drive.idle_fuel_gps if on else 0.0
+            we = drive.idle_speed_radps if on else 0.0
+            u_applied = 0.0
+        started = on and not was_on
+        if started:
+            fuel += self.start_fuel_g / self.dt_s
+        pb = interp1(tm, grid, row) + acc
+        r = interp1(soc, self._soc, self._r_dis if pb > 0 else self._r_chg)
+        soc_next = soc - battery_current_a(voc, r, pb) * self.dt_s / self.capacity_as
+        violation = (
+            overridden
+            or shortfall > TORQUE_TOLERANCE_NM
+            or soc_next < self.soc_lower - SOC_TOLERANCE
+            or soc_next > self.soc_upper + SOC_TOLERANCE
+        )
+        return StepResult(
+            u_applied,
+            te,
+            we,
+            tm,
+            drive.wm[k],
+            brake,
+            fuel,
+            pb,
+            voc,
+            r,
+            soc_next,
+            overridden,
+            shortfall,
+            violation,
+            on,
+            started,
         )
 
     @staticmethod
