@@ -29,6 +29,7 @@ OUTPUT_NAME = "u"
 
 
 def build_model(network: Network, doc: str = "") -> object:
+    """The network as a checked ONNX model in double (module docstring); ``doc`` is its doc string."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -80,6 +81,7 @@ def build_model(network: Network, doc: str = "") -> object:
 
 
 def write_onnx(network: Network, directory: Path, origin: str) -> Path:
+    """Write the network's ONNX model to ``policy.onnx`` in ``directory``; its path."""
     import onnx
 
     path = directory / ONNX_FILE

@@ -24,11 +24,13 @@ GCC_FLAGS = ("-std=c99", "-O2", "-shared", "-fPIC", "-Wall", "-Wextra", "-pedant
 
 
 def random_inputs(network: Network, n: int, rng: np.random.Generator) -> FloatArray:
+    """``n`` raw feature rows drawn uniformly within the network's ``input_ranges``."""
     lo, hi = network.input_ranges[:, 0], network.input_ranges[:, 1]
     return lo + (hi - lo) * rng.random((n, network.n_inputs))
 
 
 def compiler() -> str | None:
+    """Path of gcc on ``PATH``, or None."""
     return shutil.which("gcc")
 
 
@@ -58,6 +60,7 @@ class CPolicy:
         self.out_buffer = (ctypes.c_double * n_out)()
 
     def __call__(self, x: FloatArray) -> FloatArray:
+        """The library's outputs for each row of ``x`` (one call a row), shape (rows, ``n_out``)."""
         rows = np.atleast_2d(np.asarray(x, dtype=np.float64))
         out = np.empty((rows.shape[0], self.n_out))
         for k, row in enumerate(rows):
@@ -68,6 +71,7 @@ class CPolicy:
 
 
 def onnx_runner(path: Path) -> Callable[[FloatArray], FloatArray]:
+    """A function evaluating the ONNX file with onnxruntime on the CPU, all rows of ``x`` at once."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -96,6 +100,8 @@ def _report(reference: FloatArray, other: FloatArray, tolerance: float, how: str
 def check_c(
     network: Network, source_dir: Path, build_dir: Path, n: int = PARITY_SAMPLES, seed: int = 0
 ) -> dict[str, Any]:
+    """Compile the exported C and compare it with ``Network.forward`` on ``n`` random inputs;
+    the report: largest absolute error, tolerance, passed."""
     library = compile_c(source_dir, build_dir)
     x = random_inputs(network, n, np.random.default_rng(seed))
     c_out = CPolicy(library, network.n_inputs, network.horizon)(x)
@@ -103,6 +109,8 @@ def check_c(
 
 
 def check_onnx(network: Network, path: Path, n: int = PARITY_SAMPLES, seed: int = 0) -> dict[str, Any]:
+    """Compare the ONNX model (onnxruntime) with ``Network.forward`` on ``n`` random inputs; the
+    report: largest absolute error, tolerance, passed."""
     import onnxruntime as ort
 
     x = random_inputs(network, n, np.random.default_rng(seed))
