@@ -197,17 +197,17 @@ def simulate(
         options["lambda_file"] = lambda_file
     if calibration is not None:
         options["settings"] = getattr(calibration, strategy)
-    if strategy == "nmpc":
-        options["allow_other_vehicle"] = force  # SPEC: --force accepts a lambda made for another vehicle
-        if lambda_file is None and veh.content_hash != Vehicle.default().content_hash and not force:
-            from hevmpc.dp.study import vehicle_lambda
+    if strategy in {"nmpc", "dnn"}:
+        # SPEC: --force accepts a lambda or policy made for another vehicle
+        options["allow_other_vehicle"] = force
+    own_lambda = strategy == "nmpc" and lambda_file is None and not force
+    if own_lambda and veh.content_hash != Vehicle.default().content_hash:
+        from hevmpc.dp.study import vehicle_lambda
 
-            # a vehicle other than the default one needs its own lambda: derived (and cached)
-            options["equivalence_factor"] = vehicle_lambda(veh)
-            if not quiet:
-                typer.echo(
-                    "nmpc: lambda derived for this vehicle (DP co-state, default route's trained drives)"
-                )
+        # a vehicle other than the default one needs its own lambda: derived (and cached)
+        options["equivalence_factor"] = vehicle_lambda(veh)
+        if not quiet:
+            typer.echo("nmpc: lambda derived for this vehicle (DP co-state, default route's trained drives)")
     if strategy in {"nmpc", "dnn"}:
         options["horizon"] = horizon
     if strategy == "dp":

@@ -210,3 +210,17 @@ def test_bad_policy_folders_are_input_errors(vehicle, tmp_path, policy_dir) -> N
     (shapes / "policy.json").write_text("{")
     with pytest.raises(InputError, match="not valid JSON"):
         NeuralPolicy(vehicle, policy_dir=shapes)
+
+
+def test_a_policy_for_another_vehicle_is_refused(vehicle, tmp_path) -> None:
+    """policy.json names the vehicle whose NMPC labelled the data; another vehicle is refused."""
+    path = save_random_policy(tmp_path / "p")
+    meta = json.loads((path / "policy.json").read_text())
+    meta["vehicle"] = {"name": "heavier", "content_sha256": "0" * 64}
+    (path / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="trained for another vehicle"):
+        NeuralPolicy(vehicle, path)
+    assert NeuralPolicy(vehicle, path, allow_other_vehicle=True).network.info["vehicle"]["name"] == "heavier"
+    meta["vehicle"]["content_sha256"] = vehicle.content_hash
+    (path / "policy.json").write_text(json.dumps(meta))
+    NeuralPolicy(vehicle, path)  # its own vehicle

@@ -47,6 +47,8 @@ def subsample(rows: NDArray[np.int64], limit: int | None) -> NDArray[np.int64]:
 
 @dataclass
 class TrainResult:
+    """A finished training: the chosen network, the split, the structure search, errors and curves."""
+
     network: Network
     split: Split
     structure_search: list[dict[str, Any]]
@@ -264,6 +266,8 @@ def policy_info(dataset: Dataset, config: TrainConfig, result: TrainResult) -> d
     split = result.split
     return {
         "ood_margin": config.policy.ood_margin,
+        # the vehicle whose NMPC labelled the data: the policy is refused for another one
+        "vehicle": dict(dataset.meta.get("vehicle") or {}),
         "training_data": {
             "path": str(dataset.path),
             "hash": dataset.hash,

@@ -80,12 +80,20 @@ class NeuralPolicy(Policy):
         horizon: int | None = None,
         ood_margin: float | None = None,
         fallback: Policy | None = None,
+        allow_other_vehicle: bool = False,
     ) -> None:
         super().__init__(vehicle)
         if policy_dir is None:
             raise InputError("strategy dnn needs a trained policy folder (--policy DIR)")
         self.policy_dir = Path(policy_dir)
         self.network = Network.load(self.policy_dir)
+        made_for = (self.network.info.get("vehicle") or {}).get("content_sha256")
+        if made_for is not None and made_for != vehicle.content_hash and not allow_other_vehicle:
+            raise InputError(
+                f"{self.policy_dir}: policy trained for another vehicle "
+                f"({self.network.info['vehicle'].get('name', '?')}, {str(made_for)[:12]}) than "
+                f"{vehicle.params.name!r} ({vehicle.content_hash[:12]}); train one for it, or force it"
+            )
         self.features = FeatureExtractor(self.network.features)
         if horizon is not None and horizon < self.features.preview_length:
             raise InputError(
