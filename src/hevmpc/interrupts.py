@@ -57,6 +57,7 @@ class Interrupted(BaseException):
 
     @property
     def signal_name(self) -> str:
+        """The signal's name, e.g. ``SIGINT``."""
         return signal.Signals(self.signum).name
 
     def __str__(self) -> str:

@@ -18,12 +18,16 @@ class _Frozen(BaseModel):
 
 
 class InputSettings(_Frozen):
+    """``[inputs]``: the features the network reads."""
+
     features: Literal["paper", "all"] | list[str]
     """Which of the dataset's features the network reads: "paper" (SOC and the previewed
     accelerations, Eq. 9a), "all" (every feature in dataset.json) or a list of names."""
 
 
 class SplitSettings(_Frozen):
+    """``[split]``: the shares of the drives held out for validation and test."""
+
     validation_fraction: float = Field(gt=0.0, lt=1.0)
     """Share of the drives held out for early stopping and the choice of structure."""
     test_fraction: float = Field(gt=0.0, lt=1.0)
@@ -31,6 +35,8 @@ class SplitSettings(_Frozen):
 
 
 class StructureSettings(_Frozen):
+    """``[structure]``: the hidden layers tried, from the first structure by growth steps."""
+
     initial_hidden: tuple[int, ...] = Field(min_length=1)
     """Neurons of the hidden layers of the first structure (paper: {5, 5, 3})."""
     growth_step: tuple[int, ...] = Field(min_length=1)
@@ -59,6 +65,8 @@ class StructureSettings(_Frozen):
 
 
 class LmSettings(_Frozen):
+    """``[training.lm]``: Levenberg-Marquardt's damping and stopping rules."""
+
     mu_initial: float = Field(gt=0.0)
     """Initial damping mu of (J'J + mu I) dx = J'e."""
     mu_increase: float = Field(gt=1.0)
@@ -76,6 +84,8 @@ class LmSettings(_Frozen):
 
 
 class AdamSettings(_Frozen):
+    """``[training.adam]``: Adam's step size, batch size and early stopping."""
+
     learning_rate: float = Field(gt=0.0)
     batch_size: int = Field(ge=1)
     patience: int = Field(ge=1)
@@ -83,6 +93,8 @@ class AdamSettings(_Frozen):
 
 
 class TrainingSettings(_Frozen):
+    """``[training]``: the optimiser, its budget, seed and threads."""
+
     optimizer: Literal["lm", "adam"]
     """Levenberg-Marquardt (the paper's) or Adam."""
     max_epochs: int = Field(ge=1)
@@ -97,11 +109,15 @@ class TrainingSettings(_Frozen):
 
 
 class PolicySettings(_Frozen):
+    """``[policy]``: how the trained policy guards against inputs outside its training data."""
+
     ood_margin: float = Field(ge=0.0)
     """Inputs outside input_ranges widened by this share of each range fall back to the rule."""
 
 
 class QuickSettings(_Frozen):
+    """``[quick]``: the smaller budget of ``--quick`` (``TrainConfig.quick_variant``)."""
+
     max_epochs: int = Field(ge=1)
     max_growth: int = Field(ge=0)
     trainings_per_structure: int = Field(ge=1)
@@ -110,6 +126,8 @@ class QuickSettings(_Frozen):
 
 
 class TrainConfig(_Frozen):
+    """Every setting of a training (``default_train.toml``, with a user's file merged over it)."""
+
     inputs: InputSettings
     split: SplitSettings
     structure: StructureSettings
@@ -142,6 +160,7 @@ class TrainConfig(_Frozen):
         )
 
     def with_seed(self, seed: int) -> TrainConfig:
+        """The same settings with ``training.seed`` replaced."""
         return self.model_copy(update={"training": self.training.model_copy(update={"seed": seed})})
 
 
@@ -179,6 +198,7 @@ def _default_data() -> dict[str, Any]:
 
 
 def default_train_config() -> TrainConfig:
+    """The settings of the shipped ``default_train.toml``."""
     return _validate(_default_data(), "default_train.toml")
 
 

@@ -65,6 +65,7 @@ class Dataset:
 
     @property
     def n_samples(self) -> int:
+        """Number of trainable samples."""
         return int(self.inputs.shape[0])
 
     @property
@@ -74,6 +75,7 @@ class Dataset:
 
     @property
     def output_names(self) -> list[str]:
+        """The target columns, ``u_0`` .. ``u_{N-1}``."""
         return output_names(self.horizon)
 
     def with_features(self, names: Sequence[str]) -> Dataset:
@@ -85,6 +87,7 @@ class Dataset:
         return replace(self, features=tuple(names), inputs=self.inputs[:, columns])
 
     def subset(self, rows: NDArray[np.int64] | NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
+        """Inputs and targets of the selected rows (indices or a mask)."""
         return self.inputs[rows], self.targets[rows]
 
 

@@ -41,9 +41,11 @@ class Layout:
 
     @property
     def n_params(self) -> int:
+        """Number of parameters: every layer's weights and biases."""
         return sum(a * b + b for a, b in zip(self.sizes[:-1], self.sizes[1:], strict=True))
 
     def slices(self) -> list[tuple[slice, slice, tuple[int, int]]]:
+        """Per layer: the slices of its W and b in the flat vector and W's shape (out, in)."""
         out, start = [], 0
         for a, b in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             w = slice(start, start + a * b)
@@ -53,9 +55,11 @@ class Layout:
         return out
 
     def unflatten(self, theta: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per layer, (W, b) as views of ``theta``, W shaped (out, in)."""
         return [(theta[w].view(shape), theta[b]) for w, b, shape in self.slices()]
 
     def to_numpy(self, theta: torch.Tensor) -> tuple[list[FloatArray], list[FloatArray]]:
+        """Copies of each layer's W and of each layer's b as NumPy arrays, detached from autograd."""
         layers = self.unflatten(theta.detach())
         return [w.numpy().copy() for w, _ in layers], [b.numpy().copy() for _, b in layers]
 
@@ -123,10 +127,12 @@ class TrainingRun:
 
     @property
     def validation_mse(self) -> float:
+        """Validation MSE in u units at the best epoch: that of the parameters kept."""
         return self.curves["validation"][self.best_epoch]
 
     @property
     def train_mse(self) -> float:
+        """Training MSE in u units at the best epoch."""
         return self.curves["train"][self.best_epoch]
 
 
@@ -150,6 +156,8 @@ class Problem:
         output_scale: FloatArray,
         test: tuple[FloatArray, FloatArray] | None = None,
     ) -> Problem:
+        """The split's arrays as float64 tensors (``test`` optional)."""
+
         def t(a: FloatArray) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), dtype=DTYPE)
 
