@@ -16,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from hevmpc.settings_io import read_settings_text, validate_toml
 
-SolverName = Literal["ipopt", "fatrop", "sqp"]
-SOLVER_NAMES: tuple[str, ...] = ("ipopt", "fatrop", "sqp")
+SolverName = Literal["ipopt", "fatrop", "sqp", "sqp-c"]
+SOLVER_NAMES: tuple[str, ...] = ("ipopt", "fatrop", "sqp", "sqp-c")
 ModelName = Literal["polynomial", "smooth"]
 MODEL_NAMES: tuple[str, ...] = ("polynomial", "smooth")
 
@@ -74,6 +74,8 @@ class FatropSettings(_Frozen):
 
 
 class SqpSettings(_Frozen):
+    """``sqp`` and ``sqp-c``: CasADi's sqpmethod, run by CasADi or as compiled C."""
+
     qpsol: Literal["qrqp", "hpipm"]
     """QP solver of each SQP iteration: ``qrqp`` (CasADi's sparse active set) or ``hpipm``
     (interior point on the stage structure). qpOASES is left out: it prints a banner that no
@@ -101,7 +103,8 @@ class NmpcSettings(_Frozen):
     """Prediction model: ``polynomial`` (the paper's Eq. 2 fit, ``vehicle.control_model``) or
     ``smooth`` (cubic B-splines of the plant's maps, ``hevmpc.vehicle.smooth_model``)."""
     solver: SolverName
-    """Default solver: ``ipopt`` (the reference), ``fatrop`` or ``sqp``."""
+    """Default solver: ``ipopt`` (the reference), ``fatrop``, ``sqp`` or ``sqp-c`` (the same SQP as
+    C compiled on the host, ``hevmpc.policies.nmpc_compiled``; ``sqp`` where no compiler is)."""
     max_solve_time_s: float = Field(gt=0)
     """Wall-time cap per solve. IPOPT stops itself there; a solve of any solver that takes
     longer counts as failed (its answer would come too late) and the step falls back."""

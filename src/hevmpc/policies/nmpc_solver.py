@@ -10,8 +10,12 @@ bounds have the same structure). Every solver gets the same NLP, so they agree t
 tolerance.
 
 Solvers: ``ipopt`` (the reference: interior point, sparse), ``fatrop`` (interior point on the
-stage structure, Riccati recursion) and ``sqp`` (CasADi's sqpmethod, exact Hessian, a QP per
-iteration; with the shifted plan and its multipliers as warm start it needs 1-2 iterations).
+stage structure, Riccati recursion), ``sqp`` (CasADi's sqpmethod, exact Hessian, a QP per
+iteration; with the shifted plan and its multipliers as warm start it needs 1-2 iterations) and
+``sqp-c``: that very sqpmethod (and the seed) as the C CasADi generates for it, the PIL's, built
+once per problem by the system compiler and called in-process (``hevmpc.policies.nmpc_compiled``);
+where that cannot be had (no compiler, a failed build), CasADi's ``sqp``, and ``solver_requested``
+and ``compiled`` say so.
 
 Seed (``seed_split_points`` > 0): before each solve the stage that has just entered the horizon
 (on a cold start, every stage, the SOC rolled forward) is evaluated by the model on that many
@@ -40,12 +44,15 @@ import casadi as ca
 import numpy as np
 
 from hevmpc.interrupts import reraise_if_interrupted, signals_deferred
+from hevmpc.policies.nmpc_compiled import CompiledSqp, load_compiled_sqp
 from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS, FloatArray, NmpcProblem, StageData
 from hevmpc.policies.nmpc_settings import SOLVER_NAMES, NmpcSettings, SolverName
 
 ACCEPTED = "ok"
 TIME_CAP = "time-cap"
-_PLUGINS: dict[str, str] = {"ipopt": "ipopt", "fatrop": "fatrop", "sqp": "sqpmethod"}
+_PLUGINS: dict[str, str] = {"ipopt": "ipopt", "fatrop": "fatrop", "sqp": "sqpmethod", "sqp-c": "sqpmethod"}
+SQP_SOLVERS = ("sqp", "sqp-c")
+"""The solvers that run CasADi's sqpmethod (by CasADi, or as compiled C)."""
 STRIDE = 2
 """Decision variables per stage: SOC(k), u(k)."""
 ROWS = 2
@@ -138,17 +145,24 @@ class NmpcSolver:
     ) -> None:
         self.problem = problem
         self.settings = settings
-        self.solver_name: SolverName = solver or settings.solver
-        if self.solver_name not in SOLVER_NAMES:
-            raise ValueError(f"unknown NMPC solver {self.solver_name!r} (known: {', '.join(SOLVER_NAMES)})")
+        self.solver_requested: SolverName = solver or settings.solver
+        """The solver asked for; ``solver_name`` is the one that runs (``sqp`` for an ``sqp-c``
+        that could not be compiled)."""
+        if self.solver_requested not in SOLVER_NAMES:
+            raise ValueError(
+                f"unknown NMPC solver {self.solver_requested!r} (known: {', '.join(SOLVER_NAMES)})"
+            )
+        self.solver_name: SolverName = self.solver_requested
         n = problem.horizon
         self._n = n
         self.stage = problem.stage_function()
         self.rollout = self.stage.mapaccum("nmpc_rollout", n, [0], [0])
         """(SOC0, u(1xN), parameters(P x N)) -> (SOC(1..N), fuel g, battery power W), 1 x N each."""
         nlp = self._transcribe()
-        self._nlpsol = ca.nlpsol("nmpc_" + self.solver_name, _PLUGINS[self.solver_name], nlp, self._options())
-        rescue = settings.sqp.rescue if self.solver_name == "sqp" else "none"
+        # sqp-c: CasADi's sqp, named as the PIL's (the C is generated from it, by name)
+        name = "sqp" if self.solver_name in SQP_SOLVERS else self.solver_name
+        self._nlpsol = ca.nlpsol("nmpc_" + name, _PLUGINS[self.solver_name], nlp, self._options())
+        rescue = settings.sqp.rescue if self.solver_name in SQP_SOLVERS else "none"
         self.rescue_name: SolverName | None = None if rescue == "none" else rescue
         """Solver that re-solves from the same guess when the SQP's answer is not accepted."""
         self._rescue = (
@@ -168,13 +182,35 @@ class NmpcSolver:
         self._zero_lam_x = np.zeros_like(self._lbx)
         self._zero_lam_g = np.zeros_like(self._lbg)
         self._warm_multipliers = (self.solver_name == "ipopt" and settings.ipopt.warm_start_multipliers) or (
-            self.solver_name == "sqp" and settings.sqp.warm_start_multipliers
+            self.solver_name in SQP_SOLVERS and settings.sqp.warm_start_multipliers
         )
         self.record_iterations = False
         """Read the iteration count of every solve (costs a stats() call; off in the loop)."""
         self._seed_grid = np.linspace(0.0, 1.0, settings.seed_split_points)
         self._seed = self._seed_function() if settings.seed_split_points > 0 else None
+        self._compiled: CompiledSqp | None = None
+        self.compiled = ""
+        """``sqp-c``: where its library came from (``built:PATH``, ``cache:PATH``) or why CasADi's
+        sqpmethod runs instead; empty for the other solvers."""
+        if self.solver_name == "sqp-c":
+            self._compiled, self.compiled = self._compile()
+            if self._compiled is None:
+                self.solver_name = "sqp"
         self._warm_up()
+
+    def _compile(self) -> tuple[CompiledSqp | None, str]:
+        if self.settings.sqp.qpsol != "qrqp":
+            return None, f"qpsol {self.settings.sqp.qpsol!r} does not generate self-contained C (qrqp does)"
+        return load_compiled_sqp(self.codegen(), self.settings.sqp.max_iterations)
+
+    def describe(self) -> dict[str, object]:
+        """The solver that runs, the one asked for, and (``sqp-c``) where its library came from."""
+        return {
+            "solver": self.solver_name,
+            "solver_requested": self.solver_requested,
+            "rescue_solver": self.rescue_name,
+            "compiled": self.compiled,
+        }
 
     # -- transcription ---------------------------------------------------------------------------
 
@@ -237,11 +273,13 @@ class NmpcSolver:
         s = STRIDE
         p = self.problem
         lo, hi = float(stage.u_lower[k]), float(stage.u_upper[k])
-        cost, soc_next, power = self._seed(w[s * k], lo, hi, stage.parameters[:, k])
-        cost = cost.full().ravel()
-        soc_next = soc_next.full().ravel()
+        if self._compiled is not None:
+            cost, soc_next, power = self._compiled.seed(w[s * k], lo, hi, stage.parameters[:, k])
+        else:
+            cost_dm, soc_dm, power_dm = self._seed(w[s * k], lo, hi, stage.parameters[:, k])
+            cost, soc_next, power = cost_dm.full().ravel(), soc_dm.full().ravel(), power_dm.full().ravel()
         if stage.driving[k]:
-            bad = power.full().ravel() > p.power_limit_w
+            bad = power > p.power_limit_w
             if not p.soft:
                 bad |= soc_next < p.soc_lower + p.soc_bounds.lower_backoff
             best = int(np.argmin(np.where(bad | ~np.isfinite(cost), np.inf, cost)))
@@ -427,7 +465,10 @@ class NmpcSolver:
         t0: float,
     ) -> NmpcSolution:
         """One solver call from ``w0``; its answer checked, the time counted from ``t0``."""
-        s = STRIDE
+        if nlpsol is self._nlpsol and self._compiled is not None:
+            return self._attempt_compiled(
+                self._compiled, send_multipliers, w0, lam_x0, lam_g0, stage, lbx, ubx, t0
+            )
         args: dict[str, Any] = {
             "x0": w0,
             "p": stage.parameters.ravel(order="F"),
@@ -450,14 +491,70 @@ class NmpcSolver:
             return self._failed(w0, status, int(stats.get("iter_count", -1)), elapsed)
         elapsed = perf_counter() - t0
         iterations = int(nlpsol.stats().get("iter_count", -1)) if self.record_iterations else -1
-        primal = out["x"].full().ravel()
-        status = self._check(primal, lbx, ubx, out["g"].full().ravel(), elapsed)
+        lam_x, lam_g = (
+            (out["lam_x"].full().ravel(), out["lam_g"].full().ravel())
+            if self._warm_multipliers
+            else (None, None)
+        )
+        return self._answer(
+            out["x"].full().ravel(),
+            out["g"].full().ravel(),
+            float(out["f"]),
+            lam_x,
+            lam_g,
+            stage,
+            lbx,
+            ubx,
+            elapsed,
+            iterations,
+        )
+
+    def _attempt_compiled(
+        self,
+        compiled: CompiledSqp,
+        send_multipliers: bool,
+        w0: FloatArray,
+        lam_x0: FloatArray,
+        lam_g0: FloatArray,
+        stage: StageData,
+        lbx: FloatArray,
+        ubx: FloatArray,
+        t0: float,
+    ) -> NmpcSolution:
+        """``_attempt`` on the compiled SQP: the same inputs, the same checks, the status CasADi
+        would report."""
+        params = stage.parameters.ravel(order="F")
+        answer = compiled.solve(
+            w0, params, lbx, ubx, *((lam_x0, lam_g0) if send_multipliers else (None, None))
+        )
+        elapsed = perf_counter() - t0
+        if not answer.converged:
+            return self._failed(w0, answer.status, answer.iterations, elapsed)
+        lam_x, lam_g = (answer.lam_x, answer.lam_g) if self._warm_multipliers else (None, None)
+        return self._answer(
+            answer.x, answer.g, answer.f, lam_x, lam_g, stage, lbx, ubx, elapsed, answer.iterations
+        )
+
+    def _answer(
+        self,
+        primal: FloatArray,
+        g: FloatArray,
+        objective_g: float,
+        lam_x: FloatArray | None,
+        lam_g: FloatArray | None,
+        stage: StageData,
+        lbx: FloatArray,
+        ubx: FloatArray,
+        elapsed: float,
+        iterations: int,
+    ) -> NmpcSolution:
+        """A solver's successful answer, checked; multipliers None: not kept (zeros)."""
+        s = STRIDE
+        status = self._check(primal, lbx, ubx, g, elapsed)
         u = primal[1::s]
         if status == ACCEPTED:
             u = np.where(stage.driving, np.clip(u, stage.u_lower, stage.u_upper), 0.0)
-        if self._warm_multipliers:
-            lam_x, lam_g = out["lam_x"].full().ravel(), out["lam_g"].full().ravel()
-        else:
+        if lam_x is None or lam_g is None:
             lam_x, lam_g = self._zero_lam_x, self._zero_lam_g
         return NmpcSolution(
             u=u,
@@ -466,7 +563,7 @@ class NmpcSolver:
             solver_status="success",
             iterations=iterations,
             solve_time_s=elapsed,
-            objective_g=float(out["f"]),
+            objective_g=objective_g,
             primal=primal,
             lam_x=lam_x,
             lam_g=lam_g,
@@ -508,7 +605,8 @@ class NmpcSolver:
         """This solver for code generation: its CasADi functions and bound templates (copies;
         the u entries, which every solve sets from the step's bounds, hold 0 and 1).
 
-        Only ``sqp`` with ``qrqp`` generates self-contained C; the rescue solver is not part of it."""
+        Only ``sqp`` (and ``sqp-c``) with ``qrqp`` generates self-contained C; the rescue solver is
+        not part of it."""
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[1::STRIDE], ubx[1::STRIDE] = 0.0, 1.0
         return NmpcCodegen(
