@@ -42,6 +42,7 @@ def _feature_offsets(policy: NeuralPolicy, horizon: int) -> list[int]:
 
 
 def dnn_data_text(policy: NeuralPolicy, horizon: int) -> str:
+    """``pil_dnn_data.h``: each feature's offset in the observation, the input bounds, the safety limits."""
     model = policy.vehicle.control_model
     offsets = _feature_offsets(policy, horizon)
     lo, hi = policy.input_bounds
@@ -87,6 +88,7 @@ def python_dnn(vehicle: Vehicle, policy_dir: Path) -> NeuralPolicy:
 
 
 def dnn_files(policy: NeuralPolicy, horizon: int) -> dict[str, str]:
+    """The DNN-MPC's C files: the rule's (its fallback), the exported network, its constants, the port."""
     network = policy.network
     data = network.info.get("training_data", {})
     data_hash = data.get("hash") if isinstance(data, dict) else None

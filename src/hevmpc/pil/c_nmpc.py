@@ -102,6 +102,7 @@ def _generated_casadi(code: NmpcCodegen) -> dict[str, str]:
 
 
 def nmpc_data_text(policy: NmpcPolicy) -> str:
+    """``pil_nmpc_data.h``: the generated NLP's sizes and bounds, the policy's limits and tolerances."""
     code = policy.solver.codegen()
     problem = policy.problem
     settings = policy.settings
@@ -166,6 +167,8 @@ def nmpc_state_doubles(policy: NmpcPolicy) -> int:
 
 
 def nmpc_files(policy: NmpcPolicy) -> dict[str, str]:
+    """The NMPC's C files: the rule's (its fallback), CasADi's generated solver, its constants, the
+    port. A policy on another solver or with a rescue is refused: the C has only sqp with qrqp."""
     if tuple(STAGE_PARAMETERS) != PORTED_STAGE_PARAMETERS:
         raise RuntimeError(
             f"NMPC stage parameters are now {STAGE_PARAMETERS}; pil_strategy_nmpc.c fills "

@@ -54,6 +54,7 @@ def rule_files(rule: RulePolicy) -> dict[str, str]:
 
 
 def rule_controller_files(rule: RulePolicy) -> dict[str, str]:
+    """The C files of the rule as the controller: the rule's files and its strategy source."""
     return {**rule_files(rule), RULE_CONTROLLER_SOURCE: static_source(RULE_CONTROLLER_SOURCE)}
 
 

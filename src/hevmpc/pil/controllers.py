@@ -31,6 +31,9 @@ NMPC_TOLERANCE = 1e-6
 
 @dataclass(frozen=True)
 class Controller:
+    """What a PIL run of one strategy needs: its C files and sources, the message layout, the Python
+    policy it must agree with and the tolerance of that comparison."""
+
     name: str
     files: dict[str, str]
     """File name -> C text."""
@@ -43,6 +46,7 @@ class Controller:
 
     @property
     def horizon(self) -> int:
+        """Preview steps the controller is built for, and the closed loop runs with."""
         return self.layout.horizon
 
 
@@ -62,6 +66,7 @@ def _assemble(
 def controller(
     name: str, vehicle: Vehicle, policy_dir: Path | None = None, nmpc_settings: NmpcSettings | None = None
 ) -> Controller:
+    """The C controller of strategy ``name`` (rule, dnn or nmpc) with its Python reference policy."""
     if name == "rule":
         rule = c_rule.python_rule(vehicle)
         return _assemble(

@@ -75,15 +75,18 @@ class AddressRanges:
     controller: tuple[int, int]
 
     def arguments(self) -> list[str]:
+        """``pil_count``'s arguments: each range's bounds in hex (begin, end, harness, controller)."""
         return [
             format(v, "x") for pair in (self.begin, self.end, self.harness, self.controller) for v in pair
         ]
 
     def describe(self) -> dict[str, str]:
+        """Each range as ``0xLO-0xHI``, by name, for ``pil.json``."""
         return {k: f"0x{lo:x}-0x{hi:x}" for k, (lo, hi) in self.__dict__.items()}
 
 
 def address_ranges(chain: Toolchain, binary: Path) -> AddressRanges:
+    """The two markers' and the two sections' address ranges in the static binary (readelf and nm)."""
     table = sections(chain, binary)
     syms = symbols(chain, binary)
     missing = [s for s in (CONTROLLER_SECTION, HARNESS_SECTION) if s not in table]
@@ -127,6 +130,8 @@ def select_steps(n_steps: int, count: int) -> list[int]:
 
 @dataclass(frozen=True)
 class Counts:
+    """Instruction counts of the replayed steps, and the address ranges they were counted in."""
+
     steps: list[int]
     total: FloatArray
     """Instructions per counted step: the controller and the library code it calls."""

@@ -27,7 +27,9 @@ from hevmpc.vehicle.vehicle import Vehicle
 class Shadow(Protocol):
     """Something that decides on the same observations without driving the plant."""
 
-    def reset(self) -> None: ...
+    def reset(self) -> None:
+        """Forget the previous drive."""
+        ...
 
     def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
         """(u, elapsed_us on its machine, NaN if not measured)."""
@@ -41,9 +43,11 @@ class ProcessShadow:
         self.process = process
 
     def reset(self) -> None:
+        """Reset the controller process."""
         self.process.reset()
 
     def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
+        """The process's u and its own time of the step in us."""
         reply = self.process.step(packed)
         return reply.u, reply.elapsed_us
 
@@ -55,14 +59,18 @@ class PolicyShadow:
         self.policy = policy
 
     def reset(self) -> None:
+        """Reset the policy."""
         self.policy.reset()
 
     def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
+        """The policy's u, and NaN for the time (not measured)."""
         return self.policy.decide(obs).u, float("nan")
 
 
 @dataclass
 class StepRecord:
+    """One step: the packed observation, the controller's state before it, its reply, the shadows' answers."""
+
     observation: FloatArray
     state_before: FloatArray
     reply: Reply
@@ -89,12 +97,14 @@ class PilPolicy(Policy):
         self._state = np.zeros(process.layout.state_doubles)
 
     def reset(self) -> None:
+        """Reset the controller and every shadow, and drop the records."""
         self.records = []
         self._state = self.process.reset().state
         for shadow in self.shadows.values():
             shadow.reset()
 
     def decide(self, obs: Observation) -> Decision:
+        """Send the observation to the controller, record its reply and the shadows' answers; its decision."""
         packed = self.process.layout.pack_observation(obs)
         reply = self.process.step(packed)
         record = StepRecord(packed, self._state, reply)
@@ -105,18 +115,23 @@ class PilPolicy(Policy):
         return Decision(reply.u, reply.fallback)
 
     def describe(self) -> dict[str, object]:
+        """The strategy's name, ``pil: True`` and the settings given at construction."""
         return {"name": self.name, "pil": True, **self._describe}
 
     # -- per-step arrays -------------------------------------------------------------------------
 
     def u(self) -> FloatArray:
+        """The controller's u at each recorded step."""
         return np.array([r.reply.u for r in self.records])
 
     def elapsed_us(self) -> FloatArray:
+        """The controller's own time of each recorded step, in us on its machine."""
         return np.array([r.reply.elapsed_us for r in self.records])
 
     def shadow_u(self, name: str) -> FloatArray:
+        """The u of shadow ``name`` at each step it answered."""
         return np.array([r.shadows[name][0] for r in self.records if name in r.shadows])
 
     def shadow_us(self, name: str) -> FloatArray:
+        """The time in us of shadow ``name`` at each step it answered (NaN where not measured)."""
         return np.array([r.shadows[name][1] for r in self.records if name in r.shadows])

@@ -53,6 +53,10 @@ class ControllerFault(RuntimeError):
 
 @dataclass(frozen=True)
 class Reply:
+    """A controller's reply: u, fallback, its own time of the call (us), what decided and why,
+    iterations, its state after the command. ``source`` and ``reason`` index ``SOURCES`` and
+    ``REASONS``."""
+
     u: float
     fallback: bool
     elapsed_us: float
@@ -204,6 +208,7 @@ class ControllerProcess:
     # -- protocol --------------------------------------------------------------------------------
 
     def reset(self) -> Reply:
+        """Reset the controller and the step count; the reply carries its initial state."""
         self.steps = 0
         return self._call(self.layout.request(CMD_RESET), "reset")
 

@@ -102,17 +102,21 @@ class Layout:
 
     @property
     def observation_doubles(self) -> int:
+        """Doubles in an observation: the scalars, then N of each preview field."""
         return len(SCALARS) + len(PREVIEW_FIELDS) * self.horizon
 
     @property
     def request_doubles(self) -> int:
+        """Doubles in a request: the command, the observation, the state."""
         return 1 + self.observation_doubles + self.state_doubles
 
     @property
     def reply_doubles(self) -> int:
+        """Doubles in a reply: ``REPLY_FIELDS``, then the state."""
         return len(REPLY_FIELDS) + self.state_doubles
 
     def hello(self) -> FloatArray:
+        """The hello the controller must send: magic, version, horizon, message and state sizes, 0, 0."""
         return np.array(
             [
                 MAGIC,
@@ -144,6 +148,7 @@ class Layout:
     def request(
         self, command: int, observation: FloatArray | None = None, state: FloatArray | None = None
     ) -> bytes:
+        """A request as little-endian bytes; an observation or state not given is sent as zeros."""
         message = np.zeros(self.request_doubles)
         message[0] = command
         if observation is not None:

@@ -81,34 +81,43 @@ class StrategyResult:
 
     @property
     def steps(self) -> int:
+        """Number of steps the controller answered."""
         return len(self.policy.records) if self.policy else 0
 
     def u(self) -> FloatArray:
+        """The target's u at each step (empty if it never ran)."""
         return self.policy.u() if self.policy else np.empty(0)
 
     def host_u(self) -> FloatArray:
+        """The host build's u at each step; the target's own when the target is the host."""
         if not self.policy:
             return np.empty(0)
         return self.policy.shadow_u("host") if self.has_host_shadow else self.u()
 
     def python_u(self) -> FloatArray:
+        """The Python policy's u at each step it answered."""
         return self.policy.shadow_u("python") if self.policy else np.empty(0)
 
     def host_difference(self) -> float | None:
+        """Largest difference of the target's u from the host build's; None unless both cover every step."""
         return _max_difference(self.u(), self.host_u())
 
     def python_difference(self) -> float | None:
+        """Largest difference of the target's u from the Python policy's; None unless both cover all steps."""
         return _max_difference(self.u(), self.python_u())
 
     def matches_host(self) -> bool:
+        """Whether the run ended ``ok`` and its u equals the host build's at every step (``tolerance``)."""
         d = self.host_difference()
         return self.status == "ok" and d is not None and d <= self.tolerance
 
     def matches_python(self) -> bool:
+        """Whether the run ended ``ok`` and its u equals the Python policy's at every step (``tolerance``)."""
         d = self.python_difference()
         return self.status == "ok" and d is not None and d <= self.tolerance
 
     def summary(self) -> dict[str, Any]:
+        """The strategy's entry in ``pil.json``: status, timing, instructions, agreement, what decided."""
         out: dict[str, Any] = {"status": self.status, "steps": self.steps}
         if self.message:
             out["message"] = self.message
@@ -157,6 +166,7 @@ class StrategyResult:
         return out
 
     def trace_rows(self) -> list[dict[str, object]]:
+        """One row a step for ``trace_STRATEGY.csv`` (NaN instructions on steps not counted)."""
         if not self.policy:
             return []
         counted = {}
@@ -202,13 +212,16 @@ class PilReport:
 
     @property
     def matches_host(self) -> bool:
+        """Whether there is a strategy and every one matches its host build."""
         return bool(self.strategies) and all(s.matches_host() for s in self.strategies.values())
 
     @property
     def matches_python(self) -> bool:
+        """Whether there is a strategy and every one matches its Python policy."""
         return bool(self.strategies) and all(s.matches_python() for s in self.strategies.values())
 
     def to_json(self) -> dict[str, Any]:
+        """The content of ``pil.json``: the verdicts, each strategy's summary, how timing and counts work."""
         emulated = self.target != "host"
         return {
             "target": self.target,

@@ -61,12 +61,15 @@ class Toolchain:
 
     @property
     def can_count_instructions(self) -> bool:
+        """Whether instructions can be counted: only under the emulator, whose log counts them."""
         return self.emulated
 
     def tool(self, name: str) -> str:
+        """The binutils program ``name`` of this target (``readelf``, ``nm``, ``objcopy``), prefixed."""
         return self.binutils_prefix + name
 
     def describe(self) -> dict[str, object]:
+        """The toolchain as recorded in ``pil.json``: target, compiler, flags, runner, versions."""
         return {
             "target": self.target,
             "compiler": self.cc,
@@ -124,6 +127,7 @@ def toolchain(target: str) -> Toolchain:
 
 
 def host_compiler() -> str:
+    """Path of the host's C compiler (gcc, else cc); ``InputError`` if there is none."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         raise InputError("the PIL harness needs a host C compiler (gcc) on PATH")
@@ -152,6 +156,8 @@ def _run(command: list[str], log: list[str], cwd: Path) -> None:
 
 @dataclass(frozen=True)
 class Build:
+    """A built controller binary and the build's log."""
+
     binary: Path
     log: str
     """Every command and its output."""
