@@ -42,6 +42,7 @@ class AecmsPolicy(EcmsPolicy):
         self._integral_soc_s = 0.0
 
     def reset(self) -> None:
+        """Zero the integral of the SOC error for a new drive."""
         self._integral_soc_s = 0.0
 
     @property
@@ -58,10 +59,12 @@ class AecmsPolicy(EcmsPolicy):
         )
 
     def equivalence_factor(self, soc: float) -> float:
+        """s(k) of the PI law at this SOC and the integral so far, clamped to [s_min, s_max]."""
         a = self.aecms_settings
         return min(max(self._unclamped_factor(soc), a.equivalence_factor_min), a.equivalence_factor_max)
 
     def decide(self, obs: Observation) -> Decision:
+        """The ECMS split with this step's s; the SOC error is then integrated unless s winds up a clamp."""
         decision = super().decide(obs)
         a = self.aecms_settings
         error = self._soc_ref - obs.soc
@@ -74,4 +77,5 @@ class AecmsPolicy(EcmsPolicy):
         return decision
 
     def describe(self) -> dict[str, object]:
+        """The strategy's name and its A-ECMS settings."""
         return {"name": self.name, **self.aecms_settings.model_dump()}

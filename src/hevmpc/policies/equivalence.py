@@ -25,6 +25,8 @@ FORMS: tuple[str, ...] = ("quadratic", "quadratic_linear")
 
 @dataclass(frozen=True)
 class EquivalenceFactor:
+    """lambda(SOC) in one of the two forms, in g of fuel per unit SOC, and where it comes from."""
+
     form: LambdaForm
     lambda0: float
     """g per unit SOC at SOC_ref (negative)."""
@@ -50,10 +52,12 @@ class EquivalenceFactor:
         return self.lambda0 + self.kb * d + self.ka * d * d
 
     def to_json(self, path: str | Path) -> None:
+        """Write this factor as a lambda file (``lambda.json``)."""
         Path(path).write_text(json.dumps(asdict(self), indent=2) + "\n")
 
     @classmethod
     def from_json(cls, path: str | Path) -> EquivalenceFactor:
+        """Read a lambda file; a malformed one raises ``InputError`` naming the file and the key."""
         path = Path(path)
         try:
             data = json.loads(path.read_text())

@@ -66,6 +66,7 @@ class FeatureSource:
 
 
 def parse_feature(name: str) -> FeatureSource:
+    """Where feature ``name`` comes from; an unknown name raises ``InputError`` listing the known ones."""
     if name in SCALAR_FEATURES:
         return FeatureSource(name, SCALAR_FEATURES[name], None)
     match = _PREVIEW_NAME.match(name)
@@ -119,6 +120,7 @@ class FeatureExtractor:
         self._slices = tuple(slices)
 
     def __call__(self, obs: Observation, out: FloatArray) -> FloatArray:
+        """Write the observation's features into ``out``, in order, and return it."""
         for dst, field in self._scalars:
             out[dst] = getattr(obs, field)
         preview = obs.preview

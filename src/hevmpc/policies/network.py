@@ -99,10 +99,12 @@ class Network:
 
     @property
     def n_inputs(self) -> int:
+        """Number of input features."""
         return len(self.features)
 
     @property
     def hidden_layers(self) -> list[int]:
+        """Neurons of each hidden layer, input side first."""
         return [int(w.shape[0]) for w in self.weights[:-1]]
 
     def forward(self, x: FloatArray) -> FloatArray:
@@ -133,6 +135,7 @@ class Network:
         return lo - pad, hi + pad
 
     def policy_json(self) -> dict[str, Any]:
+        """The content of ``policy.json``: format, features, ranges, structure and the rest of ``info``."""
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,

@@ -237,6 +237,7 @@ class NeuralPolicy(Policy):
     # -- policy ----------------------------------------------------------------------------------
 
     def reset(self) -> None:
+        """Zero the fallback and projection counts and reset the fallback rule."""
         self.fallbacks = 0
         self.projections = 0
         self._fallback.reset()
@@ -250,6 +251,8 @@ class NeuralPolicy(Policy):
         return False
 
     def decide(self, obs: Observation) -> Decision:
+        """The network's u(k) through the safety layer, or the rule's (a fallback) if a feature is
+        out of range. Braking and standstill: engine only, without the network."""
         if not obs.moving or obs.demand_torque_nm <= 0.0:
             return _ENGINE_ONLY
         x = self.features(obs, self._x)
@@ -259,6 +262,7 @@ class NeuralPolicy(Policy):
         return Decision(self.safe_split(self.network_u0(x), obs))
 
     def describe(self) -> dict[str, object]:
+        """The policy folder, the network's features and structure, the training data's hash, the counts."""
         info = self.network.info
         data = info.get("training_data", {})
         return {

@@ -174,6 +174,7 @@ class NmpcPolicy(Policy):
         return self.problem.horizon
 
     def reset(self) -> None:
+        """Drop the kept plan and warm start, and zero the fallback and rescue counts, for a new drive."""
         self._plan: NmpcSolution | None = None
         self._plan_age = 0
         self._guess: Guess | None = None
@@ -183,6 +184,7 @@ class NmpcPolicy(Policy):
         self.last_step: NmpcStep | None = None
 
     def decide(self, obs: Observation) -> Decision:
+        """The split of ``step``: the NMPC's u(0), or a fallback's (the shifted plan, else the rule)."""
         step = self.step(obs)
         return Decision(step.u, step.fallback)
 
@@ -253,6 +255,7 @@ class NmpcPolicy(Policy):
         return np.clip(u, stage.u_lower[:remaining], stage.u_upper[:remaining])
 
     def describe(self) -> dict[str, object]:
+        """Solver, lambda origin, the problem, the settings, and this drive's fallbacks and rescues."""
         return {
             "name": self.name,
             "solver": self.solver.solver_name,

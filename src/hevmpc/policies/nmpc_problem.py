@@ -105,6 +105,7 @@ class NmpcProblem:
         model: ModelName = "polynomial",
         smooth: SmoothModelSettings | None = None,
     ) -> NmpcProblem:
+        """The problem of ``vehicle``: its sample time, battery bounds and named prediction model."""
         if horizon < 1:
             raise ValueError(f"NMPC horizon must be at least 1, got {horizon}")
         battery = vehicle.params.battery
@@ -123,6 +124,7 @@ class NmpcProblem:
 
     @property
     def soft(self) -> bool:
+        """Whether the SOC bounds are soft (penalised) rather than hard."""
         return self.soc_bounds.mode == "soft"
 
     def stage_function(self) -> ca.Function:
@@ -149,6 +151,7 @@ class NmpcProblem:
         )
 
     def describe(self) -> dict[str, Any]:
+        """The problem for a summary: horizon, model and its fit errors, bounds, lambda."""
         quality = self.model.quality
         return {
             "horizon": self.horizon,

@@ -87,6 +87,7 @@ class RulePolicy(Policy):
         return self._ev_speed_mps
 
     def decide(self, obs: Observation) -> Decision:
+        """The rule's split within the machines' torque limits; engine only when braking or at standstill."""
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
             return _ENGINE_ONLY
@@ -113,4 +114,5 @@ class RulePolicy(Policy):
         return min(max(u, 0.0), 1.0, obs.engine_max_torque_nm / td)
 
     def describe(self) -> dict[str, object]:
+        """The strategy's name and its rule settings."""
         return {"name": self.name, **self.settings.model_dump()}

@@ -29,6 +29,8 @@ class _Frozen(BaseModel):
 
 
 class RuleSettings(_Frozen):
+    """``[rule]``: the thresholds of electric drive and the engine's assist target."""
+
     ev_speed_max_kph: float
     """Electric drive (engine at zero torque) below this speed..."""
     ev_torque_max_nm: float
@@ -42,6 +44,8 @@ class RuleSettings(_Frozen):
 
 
 class EcmsSettings(_Frozen):
+    """``[ecms]``: the equivalence factor, its SOC feedback and the split grid."""
+
     equivalence_factor: EquivalenceFactor
     """s0: dimensionless weight of electrical energy against fuel energy."""
     soc_feedback_gain: float
