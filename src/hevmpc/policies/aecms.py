@@ -64,7 +64,7 @@ class AecmsPolicy(EcmsPolicy):
         return min(max(self._unclamped_factor(soc), a.equivalence_factor_min), a.equivalence_factor_max)
 
     def decide(self, obs: Observation) -> Decision:
-        """The ECMS split with this step's s; the SOC error is then integrated unless s winds up a clamp."""
+        """The ECMS split with this step's s; then the SOC error is integrated, unless that winds up s."""
         decision = super().decide(obs)
         a = self.aecms_settings
         error = self._soc_ref - obs.soc

@@ -251,8 +251,8 @@ class NeuralPolicy(Policy):
         return False
 
     def decide(self, obs: Observation) -> Decision:
-        """The network's u(k) through the safety layer, or the rule's (a fallback) if a feature is
-        out of range. Braking and standstill: engine only, without the network."""
+        """The network's u(k), or the rule's (a fallback) if a feature is out of range, through the
+        safety layer. Braking and standstill: engine only, without the network."""
         if not obs.moving or obs.demand_torque_nm <= 0.0:
             return _ENGINE_ONLY
         x = self.features(obs, self._x)

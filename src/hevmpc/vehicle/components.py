@@ -46,6 +46,8 @@ def bilinear(x_grid: FloatArray, y_grid: FloatArray, table: FloatArray, x: Any, 
 
 @dataclass(frozen=True)
 class EngineMap:
+    """The engine's fuel rate on (torque, speed), its full-load curve and idle speed (module docstring)."""
+
     speed_radps: FloatArray
     torque_nm: FloatArray
     """Torque grid including the extrapolated zero-torque row."""
@@ -59,6 +61,7 @@ class EngineMap:
 
     @classmethod
     def from_params(cls, p: Engine) -> EngineMap:
+        """The map of an engine's parameters: BSFC into g/s, rpm into rad/s, the zero-torque row added."""
         speed = np.asarray(p.map_speed_rpm, dtype=float) * RPM_TO_RADPS
         torque = np.asarray(p.map_torque_nm, dtype=float)
         bsfc = np.asarray(p.fuel_map_ugpj, dtype=float)
@@ -76,9 +79,11 @@ class EngineMap:
         )
 
     def fuel_rate(self, torque_nm: Any, speed_radps: Any) -> FloatArray:
+        """Fuel rate in g/s at (torque Nm, speed rad/s), bilinear on the map and held at its edges."""
         return bilinear(self.torque_nm, self.speed_radps, self.fuel_rate_gps, torque_nm, speed_radps)
 
     def max_torque(self, speed_radps: Any) -> FloatArray:
+        """Full-load torque in Nm at a speed in rad/s, linear and held at the map's ends."""
         return np.interp(speed_radps, self.speed_radps, self.max_torque_at_speed_nm)
 
     def rows_at(self, speed_radps: Any) -> FloatArray:
@@ -95,6 +100,8 @@ class EngineMap:
 
 @dataclass(frozen=True)
 class MotorMap:
+    """The motor's electrical input power on (speed, torque) and its torque limits (module docstring)."""
+
     speed_radps: FloatArray
     torque_nm: FloatArray
     battery_power_w: FloatArray
@@ -104,6 +111,7 @@ class MotorMap:
 
     @classmethod
     def from_params(cls, p: Motor) -> MotorMap:
+        """The map of a motor's parameters: its efficiency turned into electrical power, rpm into rad/s."""
         speed = np.asarray(p.map_speed_rpm, dtype=float) * RPM_TO_RADPS
         torque = np.asarray(p.map_torque_nm, dtype=float)
         eff = np.asarray(p.efficiency_map_pct, dtype=float) / 100.0
@@ -122,9 +130,11 @@ class MotorMap:
         )
 
     def power(self, torque_nm: Any, speed_radps: Any) -> FloatArray:
+        """Electrical input power in W at (torque Nm, speed rad/s), negative when generating."""
         return bilinear(self.speed_radps, self.torque_nm, self.battery_power_w, speed_radps, torque_nm)
 
     def max_motor_torque(self, speed_radps: Any) -> FloatArray:
+        """Motoring torque limit in Nm at a speed in rad/s, linear and held at the map's ends."""
         return np.interp(speed_radps, self.speed_radps, self.max_motor_torque_at_speed_nm)
 
     def max_generator_torque(self, speed_radps: Any) -> FloatArray:
@@ -153,6 +163,8 @@ class MotorMap:
 
 @dataclass(frozen=True)
 class BatteryTables:
+    """The battery's Vc(SOC) and R(SOC) tables, its capacity and its power and SOC limits."""
+
     soc: FloatArray
     voc_v: FloatArray
     r_discharge_ohm: FloatArray
@@ -164,6 +176,7 @@ class BatteryTables:
 
     @classmethod
     def from_params(cls, p: Battery) -> BatteryTables:
+        """The tables of a battery's parameters."""
         return cls(
             soc=np.asarray(p.soc_table, dtype=float),
             voc_v=np.asarray(p.open_circuit_voltage_v, dtype=float),
@@ -176,6 +189,7 @@ class BatteryTables:
         )
 
     def voc(self, soc: Any) -> FloatArray:
+        """Open-circuit voltage in V at a SOC, linear in the table and held at its ends."""
         return np.interp(soc, self.soc, self.voc_v)
 
     def resistance(self, soc: Any, power_w: Any) -> FloatArray:

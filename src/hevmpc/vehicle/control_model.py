@@ -27,6 +27,8 @@ _DENSE_SOC_POINTS = 81
 
 @dataclass(frozen=True)
 class FitQuality:
+    """How well one fit matches its data: R^2, RMS and largest absolute error (in ``unit``), points."""
+
     r2: float
     rmse: float
     max_abs_error: float
@@ -35,6 +37,7 @@ class FitQuality:
 
     @classmethod
     def of(cls, fitted: np.ndarray, data: np.ndarray, unit: str) -> FitQuality:
+        """The quality of ``fitted`` against ``data``."""
         residual = fitted - data
         ss_res = float(np.sum(residual**2))
         ss_tot = float(np.sum((data - data.mean()) ** 2))
@@ -66,16 +69,20 @@ class ControlModel:
     quality: dict[str, FitQuality]
 
     def fuel_rate_gps(self, engine_torque_nm: Any, engine_speed_radps: Any) -> Any:
+        """Fuel rate in g/s by the Eq. 2 polynomial (a0..a5) at (torque Nm, speed rad/s), floored at 0."""
         ops = backend(engine_torque_nm, engine_speed_radps)
         return ops.fmax(quadratic_poly(self.fuel_coefficients, engine_torque_nm, engine_speed_radps), 0.0)
 
     def battery_power_w(self, motor_torque_nm: Any, motor_speed_radps: Any) -> Any:
+        """Battery power in W by Eq. 2b (b0..b5) at (motor torque Nm, speed rad/s); negative when charging."""
         return quadratic_poly(self.battery_power_coefficients, motor_torque_nm, motor_speed_radps)
 
     def voc_v(self, soc: Any) -> Any:
+        """Open-circuit voltage in V at a SOC, by the fitted polynomial."""
         return poly1(self.voc_poly, soc)
 
     def resistance_ohm(self, soc: Any, power_w: Any) -> Any:
+        """Internal resistance in ohm at a SOC: the discharge fit for positive power, else the charge fit."""
         ops = backend(soc, power_w)
         return ops.if_else(power_w > 0, poly1(self.r_discharge_poly, soc), poly1(self.r_charge_poly, soc))
 
@@ -92,6 +99,7 @@ class ControlModel:
         )
 
     def report(self) -> dict[str, Any]:
+        """The coefficients and fit qualities (what ``hevmpc vehicle fit`` prints)."""
         return {
             "fuel_rate_gps": {"coefficients_a0_a5": list(self.fuel_coefficients)},
             "battery_power_w": {"coefficients_b0_b5": list(self.battery_power_coefficients)},
@@ -107,6 +115,7 @@ def _quadratic_design(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def fit_control_model(vehicle: Vehicle) -> ControlModel:
+    """The control-oriented model of ``vehicle``, fitted by least squares to its maps (module docstring)."""
     engine, motor, battery = vehicle.engine, vehicle.motor, vehicle.battery
     settings = vehicle.params.control_model
 

@@ -87,12 +87,14 @@ class MapSpline:
         """The same function on numbers (auto-mapped over columns)."""
 
     def symbolic(self, *args: Any) -> Any:
+        """The spline at CasADi symbols, each clamped into the extended grid."""
         clamped = [
             ca.fmin(ca.fmax(a, lo), hi) for a, lo, hi in zip(args, self.lower, self.upper, strict=True)
         ]
         return self.spline(ca.vertcat(*clamped))
 
     def __call__(self, *args: Any) -> Any:
+        """The spline at the arguments: a CasADi expression, a float, or an array of the broadcast shape."""
         if _is_symbolic(*args):
             return self.symbolic(*args)
         if all(type(a) is float for a in args):
@@ -126,17 +128,21 @@ class SmoothControlModel:
     quality: dict[str, FitQuality]
 
     def fuel_rate_gps(self, engine_torque_nm: Any, engine_speed_radps: Any) -> Any:
+        """Fuel rate in g/s on the fuel spline at (engine torque Nm, speed rad/s)."""
         return self.fuel(engine_torque_nm, engine_speed_radps)
 
     def battery_power_w(self, motor_torque_nm: Any, motor_speed_radps: Any) -> Any:
+        """Battery power in W on the power spline at (motor torque Nm, speed rad/s)."""
         return self.power(motor_torque_nm, motor_speed_radps)
 
     def voc_v(self, soc: Any) -> Any:
+        """Open-circuit voltage in V at a SOC: the spline, or the polynomial of the ``polynomial`` battery."""
         if self.voc is None:
             return self.polynomial.voc_v(soc)
         return self.voc(soc)
 
     def resistance_ohm(self, soc: Any, power_w: Any) -> Any:
+        """Resistance in ohm at a SOC, discharge for positive power, else charge: splines or polynomials."""
         if self.r_discharge is None or self.r_charge is None:
             return self.polynomial.resistance_ohm(soc, power_w)
         ops = backend(soc, power_w)
@@ -155,6 +161,7 @@ class SmoothControlModel:
         )
 
     def report(self) -> dict[str, Any]:
+        """The model's kind, spline grids and smoothing, battery model and fit qualities, for a report."""
         return {
             "kind": "smooth",
             "fuel_rate_gps": {"bspline_grid": list(self.fuel.grid_shape), "smoothing": self.smoothing},

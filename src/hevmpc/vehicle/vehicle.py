@@ -60,6 +60,7 @@ class DriveDemand:
 
     @property
     def n_steps(self) -> int:
+        """Number of steps of the demand."""
         return len(self.speed_mps)
 
 
@@ -114,6 +115,7 @@ class Vehicle:
 
     @property
     def sample_time_s(self) -> float:
+        """The vehicle's sample time in s; a cycle it drives must have the same."""
         return self.params.sample_time_s
 
     @cached_property
@@ -144,6 +146,8 @@ class Vehicle:
     def demand_from_speed(
         self, speed: FloatArray, accel: FloatArray, grade_pct: FloatArray, cycle: Cycle
     ) -> DriveDemand:
+        """Per-step demand from each step's mean speed (m/s), acceleration (m/s^2) and grade (%):
+        road load, gear (with kick-down), shaft torque and speeds, the machines' torque limits."""
         c = self.params.chassis
         d = self.params.driveline
         moving = speed > 0
