@@ -75,10 +75,13 @@ def _label_order(label: str) -> tuple[int, str]:
 
 
 class Table:
+    """A titled table of the report, with an optional note, written as Markdown or as HTML."""
+
     def __init__(self, title: str, header: list[str], rows: list[list[Any]], note: str = "") -> None:
         self.title, self.header, self.rows, self.note = title, header, rows, note
 
     def markdown(self) -> str:
+        """The table as Markdown: a ``###`` title, the rows, the note below."""
         lines = [f"### {self.title}", "", "| " + " | ".join(self.header) + " |"]
         lines.append("| " + " | ".join("---" for _ in self.header) + " |")
         lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in self.rows]
@@ -87,6 +90,7 @@ class Table:
         return "\n".join(lines) + "\n"
 
     def html(self) -> str:
+        """The table as HTML with every cell escaped: an ``h3`` title, the table, the note below."""
         head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
         body = "".join(
             "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in self.rows
@@ -296,6 +300,8 @@ def _mean_gap(results: list[dict[str, Any]], drive_set: str | None, label: str) 
 
 
 def paper_comparison(results: list[dict[str, Any]]) -> Table:
+    """The paper's headline fuel differences beside this run's (differences of mean gaps to the DP)."""
+
     def diff(drive_set: str | None, a: str, b: str) -> str:
         ga, gb = _mean_gap(results, drive_set, a), _mean_gap(results, drive_set, b)
         return _fmt(ga - gb if ga is not None and gb is not None else None)
