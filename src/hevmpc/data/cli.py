@@ -60,7 +60,15 @@ def _default():
         seed=study.drives.seed,
     )
     c = study.collect
-    config = CollectionConfig(soc0=c.soc0, min_samples=c.min_samples, horizon=study.nmpc.horizon, seed=c.seed)
+    config = CollectionConfig(
+        soc0=c.soc0,
+        min_samples=c.min_samples,
+        horizon=study.nmpc.horizon,
+        seed=c.seed,
+        soc_range=c.soc_range,
+        soc_reset_steps=c.soc_reset_steps,
+        speed_scales=c.speed_scales,
+    )
     return source, config, study.vehicle
 
 

@@ -14,6 +14,18 @@ Interrupted (Ctrl-C, SIGTERM), the collection ends its workers at once (they lea
 the parent: ``hevmpc.interrupts.worker_pool``) or cancels its work on the cluster, and keeps the
 parts written so far.
 
+Coverage (issue 14): a network is only asked where its data went, so the collection can widen it.
+
+- SOC: ``soc_range`` is the window drawn SOCs come from (default: the range of ``soc0``), and
+  ``soc_reset_steps`` = K restarts an episode every K steps at a SOC drawn uniformly from it. A
+  reset is a fresh closed-loop run of the NMPC (plant SOC and solver state) on the drive's steps
+  [a, a + K), simulated on the drive from step a with ``horizon`` more steps so that every
+  recorded step sees the drive's true preview; samples keep the drive's step numbers. The drawn
+  SOCs come from the seed's ``SeedSequence`` (episode by episode), so they are deterministic.
+- Speed: ``speed_scales`` adds each drive once more per factor f, speed x f on a time axis
+  stretched by sqrt(f) (``scaled_drive``): accelerations scale by sqrt(f), the distance by
+  f^1.5; the cycle validator (|a| <= 5 m/s^2) checks the result.
+
 Parallel: local worker processes, or a Dask distributed cluster (``scheduler`` address). Episodes
 are deterministic (the NMPC has no randomness); the seed's ``SeedSequence`` only draws the extra
 initial SOCs needed to reach ``min_samples``, so either backend gives the same samples.
@@ -66,7 +78,13 @@ class CollectionConfig(BaseModel):
     """At least this many samples: episodes from extra initial SOCs are added until reached."""
     horizon: int = Field(ge=1)
     seed: int
-    """Draws the extra initial SOCs (uniform over the range of ``soc0``)."""
+    """Draws the extra initial SOCs and the reset SOCs (uniform over ``soc_range``)."""
+    soc_range: tuple[float, float] | None = None
+    """[low, high] of the drawn SOCs; default: the range of ``soc0``."""
+    soc_reset_steps: int | None = Field(default=None, ge=1)
+    """Restart every episode each this many steps at a drawn SOC (module docstring); None: never."""
+    speed_scales: list[float] = Field(default_factory=list)
+    """Each drive is also collected at speed x f (time x sqrt(f)) for every factor f here."""
     lambda_file: str | None = None
     """lambda.json for the NMPC; the package default when absent."""
     features: list[str] | None = None
@@ -75,9 +93,34 @@ class CollectionConfig(BaseModel):
 
 @dataclass(frozen=True)
 class Episode:
+    """One closed-loop NMPC run over a drive, from ``soc0``, restarted at each of ``resets``."""
+
     index: int
     drive: Cycle
     soc0: float
+    resets: tuple[tuple[int, float], ...] = ()
+    """(step, SOC) where the run restarts at that SOC, in increasing step order."""
+
+
+def scaled_drive(drive: Cycle, factor: float) -> Cycle:
+    """``drive`` at ``factor`` x its speed on a time axis stretched by sqrt(factor) (so its
+    accelerations scale by sqrt(factor)), resampled to its sample time; named ``<name>-x<f>``."""
+    if not factor > 0:
+        raise InputError(f"collect: speed scale {factor}: must be positive")
+    stretch = float(np.sqrt(factor))
+    return Cycle.from_arrays(
+        f"{drive.name}-x{factor:g}",
+        drive.time_s * stretch,
+        drive.speed_mps * factor,
+        drive.grade_pct,
+        sample_time_s=drive.sample_time_s,
+        source=f"{drive.source or drive.name} at speed x{factor:g}, time x{stretch:.4g}",
+    )
+
+
+def with_scaled_drives(drives: Sequence[Cycle], scales: Sequence[float]) -> list[Cycle]:
+    """The drives followed by each of them at every speed scale (``scaled_drive``)."""
+    return [*drives, *(scaled_drive(d, f) for f in scales for d in drives)]
 
 
 def default_features(horizon: int) -> list[str]:
@@ -148,12 +191,30 @@ def run_episode(
         equivalence_factor=equivalence_factor,
     )
     recorder = _Recorder(nmpc, features)
-    simulate(episode.drive, recorder, soc0=episode.soc0, horizon=config.horizon)
-    rows = recorder.rows
+    drive = episode.drive
+    if not episode.resets:
+        simulate(drive, recorder, soc0=episode.soc0, horizon=config.horizon)
+        rows = recorder.rows
+    else:
+        rows = []
+        starts = [(0, episode.soc0), *episode.resets]
+        ends = [s for s, _ in episode.resets] + [drive.n_steps]
+        for (start, soc), end in zip(starts, ends, strict=True):
+            # the segment's steps plus the preview they read, so every recorded step sees the drive
+            last = min(end + config.horizon, drive.n_steps)
+            segment = Cycle.from_arrays(
+                drive.name,
+                drive.time_s[start : last + 1],
+                drive.speed_mps[start : last + 1],
+                drive.grade_pct[start : last + 1],
+                sample_time_s=drive.sample_time_s,
+            )
+            simulate(segment, recorder, soc0=soc, horizon=config.horizon)
+            rows += [(start + r[0], *r[1:]) for r in recorder.rows if r[0] < end - start]
     n = len(rows)
     frame = samples_frame(
         features,
-        [episode.drive.name] * n,
+        [drive.name] * n,
         [r[0] for r in rows],
         np.array([r[1] for r in rows]).reshape(n, len(features)),
         np.array([r[2] for r in rows]).reshape(n, config.horizon),
@@ -170,9 +231,10 @@ def plan_episodes(
 ) -> list[Episode]:
     """Every drive from every ``soc0``, then from extra drawn SOCs until ``min_samples`` is
     reached (counting the steps with positive demand of ``vehicle``, default the default
-    vehicle: the steps that become samples)."""
+    vehicle: the steps that become samples); with ``soc_reset_steps``, each episode's resets."""
     if not drives:
         raise InputError("collect: no drives to collect on")
+    drives = with_scaled_drives(drives, config.speed_scales)
     vehicle = vehicle or Vehicle.default()
     for d in drives:
         if abs(d.sample_time_s - vehicle.sample_time_s) > 1e-12:
@@ -186,13 +248,24 @@ def plan_episodes(
     episodes = [Episode(0, d, s) for s in config.soc0 for d in drives]
     total = len(config.soc0) * sum(per_drive)
     rng = np.random.default_rng(np.random.SeedSequence(config.seed))
-    lo, hi = min(config.soc0), max(config.soc0)
+    lo, hi = config.soc_range or (min(config.soc0), max(config.soc0))
+    if not lo <= hi:
+        raise InputError(f"collect: soc_range [{lo}, {hi}]: low above high")
     while total < config.min_samples:
         soc = float(rng.uniform(lo, hi)) if hi > lo else lo
         for d, count in zip(drives, per_drive, strict=True):
             episodes.append(Episode(0, d, soc))
             total += count
-    return [Episode(i, e.drive, e.soc0) for i, e in enumerate(episodes)]
+    k = config.soc_reset_steps
+    # the resets come from their own stream, so adding them leaves the extra episodes' SOCs alone
+    resets = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(1,)))
+    planned = []
+    for i, e in enumerate(episodes):
+        points: tuple[tuple[int, float], ...] = ()
+        if k is not None:
+            points = tuple((s, float(resets.uniform(lo, hi))) for s in range(k, e.drive.n_steps, k))
+        planned.append(Episode(i, e.drive, e.soc0, points))
+    return planned
 
 
 def _part_name(index: int) -> str:
@@ -369,7 +442,10 @@ def collect(
         "samples": len(samples),
         "trainable": int((samples["status"] == "ok").sum()),
         "status_counts": samples["status"].value_counts().to_dict(),
-        "episodes": [{"index": e.index, "drive": e.drive.name, "soc0": e.soc0} for e in episodes],
+        "episodes": [
+            {"index": e.index, "drive": e.drive.name, "soc0": e.soc0, "resets": len(e.resets)}
+            for e in episodes
+        ],
     }
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     if tmp.exists():

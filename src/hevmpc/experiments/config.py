@@ -52,6 +52,13 @@ class CollectConfig(_Section):
 
     soc0: list[float]
     """Initial SOCs of the closed-loop NMPC runs over the trained drives."""
+    soc_range: tuple[float, float]
+    """[low, high] of the drawn SOCs (extra episodes and resets): the window the network covers."""
+    soc_reset_steps: int | None = Field(default=None, ge=1)
+    """Restart each run every this many steps at a SOC drawn from ``soc_range`` (absent: never)."""
+    speed_scales: list[float]
+    """Each trained drive is also collected at speed x f, time x sqrt(f), for every f here (the
+    standard cycles' speeds; ``hevmpc.data.collect.scaled_drive``)."""
     min_samples: int = Field(ge=1)
     workers: int = Field(ge=1)
     seed: int
@@ -116,6 +123,7 @@ class QuickConfig(_Section):
     dp_split_points: int
     collect_soc0: list[float]
     collect_min_samples: int
+    collect_speed_scales: list[float]
     train_quick: bool
     standard_cycles: list[str]
     pil_steps: int
@@ -149,7 +157,11 @@ class StudyConfig(_Section):
                     update={"soc_points": q.dp_soc_points, "split_points": q.dp_split_points}
                 ),
                 "collect": self.collect.model_copy(
-                    update={"soc0": q.collect_soc0, "min_samples": q.collect_min_samples}
+                    update={
+                        "soc0": q.collect_soc0,
+                        "min_samples": q.collect_min_samples,
+                        "speed_scales": q.collect_speed_scales,
+                    }
                 ),
                 "train": self.train.model_copy(update={"quick": q.train_quick}),
                 "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),

@@ -99,11 +99,16 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
 
     drives = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR).trained
     c = ctx.config.collect
+    # the trained drives, and each again at the standard cycles' speeds (``[collect] speed_scales``):
+    # never an evaluated drive
     config = CollectionConfig(
         soc0=c.soc0,
         min_samples=c.min_samples,
         horizon=ctx.config.nmpc.horizon,
         seed=c.seed,
+        soc_range=c.soc_range,
+        soc_reset_steps=c.soc_reset_steps,
+        speed_scales=c.speed_scales,
         lambda_file=str(ctx.inputs["dp"] / "lambda.json"),
     )
     # collected in the stage's scratch, which an interrupted run keeps: the next run resumes there
