@@ -113,6 +113,13 @@ class PolicySettings(_Frozen):
 
     ood_margin: float = Field(ge=0.0)
     """Inputs outside input_ranges widened by this share of each range fall back to the rule."""
+    ood: Literal["box", "mahalanobis"]
+    """The detector the policy uses: ``box`` (the widened ranges alone) or ``mahalanobis`` (the
+    box, and the squared Mahalanobis distance from the training inputs above its threshold)."""
+    ood_false_alarm_rate: float = Field(gt=0.0, lt=1.0)
+    """Share of the validation rows the distance alone flags: its threshold is their quantile."""
+    ood_ridge: float = Field(gt=0.0)
+    """Added to the covariance's diagonal (normalised units) before inverting it."""
 
 
 class QuickSettings(_Frozen):

@@ -6,6 +6,9 @@
    times), run ``trainings_per_structure`` trainings from fresh weights; keep the best by
    validation error. The structure whose best training has the lowest validation error wins.
 4. Report the test error of the winner, which took no part in any choice.
+5. Fit the out-of-distribution detector (``fit_distance_detector``): the training inputs' mean
+   and regularised inverse covariance in the normalised space, and a threshold on the squared
+   Mahalanobis distance that ``ood_false_alarm_rate`` of the validation rows exceed.
 
 Randomness: one ``numpy.random.SeedSequence`` per purpose, keyed by position, from the one seed:
 ``(seed, spawn_key=(0,))`` shuffles the drives, ``(seed, spawn_key=(1, j, r))`` seeds training
@@ -57,11 +60,59 @@ class TrainResult:
     """Learning curves of the chosen training (MSE in u units per epoch)."""
     test_errors: FloatArray
     """(n_test, horizon) network output minus NMPC label on the test drives (paper Eq. 11)."""
+    detector: DistanceDetector | None = None
+    """The fitted Mahalanobis detector (its arrays are also the network's ``ood_*``)."""
 
     @property
     def best_epoch(self) -> int:
         """Epoch of the chosen training's lowest validation error (the parameters kept)."""
         return int(np.argmin(self.curves["validation"]))
+
+
+@dataclass(frozen=True)
+class DistanceDetector:
+    """The Mahalanobis detector of a policy (``fit_distance_detector``)."""
+
+    mean: FloatArray
+    """Training inputs' mean in the normalised space."""
+    precision: FloatArray
+    """Inverse of their covariance + ridge * I."""
+    threshold: float
+    """Squared distance above which an input is out of distribution."""
+    info: dict[str, Any]
+    """policy.json's ``ood`` entries of the fit (ridge, rates, rows)."""
+
+
+def fit_distance_detector(
+    x_train_n: FloatArray, x_validation_n: FloatArray, ridge: float, false_alarm_rate: float
+) -> DistanceDetector:
+    """Mean and regularised precision of the normalised training inputs, and the threshold that
+    ``false_alarm_rate`` of the (held-out) validation rows exceed."""
+    mean = x_train_n.mean(axis=0)
+    centred = x_train_n - mean
+    covariance = centred.T @ centred / max(len(x_train_n) - 1, 1)
+    precision = np.linalg.inv(covariance + ridge * np.eye(covariance.shape[0]))
+    precision = 0.5 * (precision + precision.T)
+
+    def distance_sq(x: FloatArray) -> FloatArray:
+        z = x - mean
+        return np.asarray(np.einsum("ij,jk,ik->i", z, precision, z))
+
+    calibration = distance_sq(x_validation_n) if len(x_validation_n) else distance_sq(x_train_n)
+    threshold = float(np.quantile(calibration, 1.0 - false_alarm_rate, method="higher"))
+    return DistanceDetector(
+        mean=mean,
+        precision=precision,
+        threshold=threshold,
+        info={
+            "threshold": threshold,
+            "false_alarm_rate": false_alarm_rate,
+            "ridge": ridge,
+            "calibrated_on": "validation" if len(x_validation_n) else "train",
+            "validation_alarm_rate": float(np.mean(calibration > threshold)),
+            "train_alarm_rate": float(np.mean(distance_sq(x_train_n) > threshold)),
+        },
+    )
 
 
 def training_budget(config: TrainConfig) -> int:
@@ -248,9 +299,15 @@ def _train_network(
     for name, rows in (("validation", split.validation), ("test", split.test)):
         _, y = dataset.subset(rows)
         errors[f"{name}_mse_mean_predictor"] = float(np.mean((y - mean_prediction) ** 2))
+    p = config.policy
+    detector = fit_distance_detector(
+        normalise(train_rows)[0], normalise(split.validation)[0], p.ood_ridge, p.ood_false_alarm_rate
+    )
+    network = replace(network, ood_mean=detector.mean, ood_precision=detector.precision)
     x_test, y_test = dataset.subset(split.test)
     return TrainResult(
         network=network,
+        detector=detector,
         split=split,
         structure_search=structure_search,
         errors=errors,
@@ -266,6 +323,12 @@ def policy_info(dataset: Dataset, config: TrainConfig, result: TrainResult) -> d
     split = result.split
     return {
         "ood_margin": config.policy.ood_margin,
+        "ood": {
+            "method": config.policy.ood,
+            "box": "input_ranges widened by ood_margin x width",
+            "distance": "(x_n - ood_mean)' ood_precision (x_n - ood_mean) > threshold (weights.npz)",
+            **(result.detector.info if result.detector else {}),
+        },
         # the vehicle whose NMPC labelled the data: the policy is refused for another one
         "vehicle": dict(dataset.meta.get("vehicle") or {}),
         "training_data": {

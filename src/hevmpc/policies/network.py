@@ -6,7 +6,13 @@ POLICY_DIR (SPEC: Policies) holds
   the normalisation ``x_center``, ``x_gain``, ``y_center``, ``y_gain``;
 - ``policy.json``: ``features`` (names in order), ``input_ranges`` (the training data's
   [min, max] per feature), ``horizon``, ``outputs``, ``hidden_layers``, ``activation``,
-  ``ood_margin``, the training data hash, hyper-parameters, errors and the structure search.
+  ``ood_margin``, ``ood`` (the out-of-distribution detector), the training data hash,
+  hyper-parameters, errors and the structure search.
+
+With the Mahalanobis detector, ``weights.npz`` also holds ``ood_mean`` (the training inputs' mean
+in the normalised space x_n) and ``ood_precision`` (the inverse of their covariance plus
+``ood.ridge`` x I): ``distance_sq(x) = (x_n - mean)' precision (x_n - mean)``, compared with
+``ood.threshold`` (policy.json).
 
 The network is the paper's Eq. 10 with MATLAB's mapminmax normalisation on both sides:
 
@@ -68,6 +74,10 @@ class Network:
     """(n_in, 2): the training data's [min, max] per feature."""
     info: dict[str, Any] = field(default_factory=dict, repr=False)
     """The rest of policy.json (training data, hyper-parameters, errors, ...)."""
+    ood_mean: FloatArray | None = None
+    """(n_in,): the training inputs' mean in the normalised space (Mahalanobis detector)."""
+    ood_precision: FloatArray | None = None
+    """(n_in, n_in): the inverse of their regularised covariance, symmetric positive definite."""
 
     def __post_init__(self) -> None:
         n_in, n_out = len(self.features), self.horizon
@@ -91,7 +101,19 @@ class Network:
                 problems.append(f"{name} has shape {arr.shape}, expected ({n},)")
         if self.input_ranges.shape != (n_in, 2):
             problems.append(f"input_ranges has shape {self.input_ranges.shape}, expected ({n_in}, 2)")
+        if (self.ood_mean is None) != (self.ood_precision is None):
+            problems.append("ood_mean and ood_precision come together")
+        elif (
+            self.ood_mean is not None
+            and self.ood_precision is not None
+            and (self.ood_mean.shape != (n_in,) or self.ood_precision.shape != (n_in, n_in))
+        ):
+            problems.append(
+                f"ood_mean {self.ood_mean.shape} / ood_precision {self.ood_precision.shape}: "
+                f"expected ({n_in},) / ({n_in}, {n_in})"
+            )
         arrays = [*self.weights, *self.biases, self.x_center, self.x_gain, self.y_center, self.y_gain]
+        arrays += [a for a in (self.ood_mean, self.ood_precision) if a is not None]
         if not all(np.isfinite(a).all() for a in arrays):
             problems.append("weights or normalisation are not all finite")
         if problems:
@@ -128,6 +150,29 @@ class Network:
         biases[-1] = biases[-1] / self.y_gain + self.y_center
         return weights, biases
 
+    def normalise(self, x: FloatArray) -> FloatArray:
+        """Raw features (rows) onto the network's input scale x_n = (x - x_center) * x_gain."""
+        return (np.asarray(x, dtype=np.float64) - self.x_center) * self.x_gain
+
+    def distance_sq(self, x: FloatArray) -> FloatArray:
+        """Squared Mahalanobis distance of raw features (rows) from the training inputs, in the
+        normalised space; needs ``ood_mean`` and ``ood_precision``."""
+        if self.ood_mean is None or self.ood_precision is None:
+            raise InputError("policy network: no Mahalanobis detector (ood_mean, ood_precision)")
+        z = np.atleast_2d(self.normalise(x)) - self.ood_mean
+        d2 = np.einsum("ij,jk,ik->i", z, self.ood_precision, z)
+        return d2 if np.ndim(x) > 1 else d2[0]
+
+    def folded_distance(self) -> FloatArray:
+        """(n_in, n_in + 1) matrix [A | a] with distance_sq(x) = |A x + a|^2 for raw features x:
+        the precision's Cholesky factor with the normalisation folded in, for the per-step path."""
+        if self.ood_mean is None or self.ood_precision is None:
+            raise InputError("policy network: no Mahalanobis detector (ood_mean, ood_precision)")
+        # precision = L L', so z' P z = |L' z|^2, z = x * g - (c * g + mean)
+        upper = np.linalg.cholesky(self.ood_precision).T
+        a = upper * self.x_gain
+        return np.column_stack([a, -upper @ (self.x_center * self.x_gain + self.ood_mean)])
+
     def widened_ranges(self, margin: float) -> tuple[FloatArray, FloatArray]:
         """input_ranges widened on each side by ``margin`` times the range's width."""
         lo, hi = self.input_ranges[:, 0], self.input_ranges[:, 1]
@@ -161,6 +206,8 @@ class Network:
         }
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             arrays[f"W{i}"], arrays[f"b{i}"] = w, b
+        if self.ood_mean is not None and self.ood_precision is not None:
+            arrays["ood_mean"], arrays["ood_precision"] = self.ood_mean, self.ood_precision
         weights_path = directory / WEIGHTS_FILE
         np.savez(weights_path, allow_pickle=False, **arrays)
         meta = self.policy_json()
@@ -223,6 +270,8 @@ class Network:
                 y_gain=arrays["y_gain"],
                 input_ranges=np.asarray(meta["input_ranges"], dtype=np.float64),
                 info=info,
+                ood_mean=arrays.get("ood_mean"),
+                ood_precision=arrays.get("ood_precision"),
             )
         except (InputError, ValueError, TypeError) as exc:
             raise InputError(f"{directory}: {exc}") from None

@@ -7,6 +7,10 @@ Per step, for positive demand while moving:
 2. Out-of-distribution guard: a feature outside the training data's ``input_ranges`` widened by
    ``ood_margin`` of each range's width (policy.json, default 10 %) means the network would
    extrapolate; the rule (``RulePolicy``) decides instead and the step counts as a fallback.
+   With the Mahalanobis detector (policy.json ``ood.method = "mahalanobis"``, or ``ood=`` here),
+   an input inside the box whose squared Mahalanobis distance from the training inputs (in the
+   normalised space, ``Network.distance_sq``) exceeds the calibrated threshold falls back too: a
+   combination of inputs the data never held. ``fallbacks_by_cause`` counts box and distance.
 3. The network's u(k) (the first of its N outputs; the rest is the plan the NMPC would follow),
    evaluated in NumPy with the normalisation folded into the first and last layer.
 4. Safety layer: clip to [0, 1]; keep the engine and motor within their torque limits
@@ -81,6 +85,7 @@ class NeuralPolicy(Policy):
         ood_margin: float | None = None,
         fallback: Policy | None = None,
         allow_other_vehicle: bool = False,
+        ood: str | None = None,
     ) -> None:
         super().__init__(vehicle)
         if policy_dir is None:
@@ -109,9 +114,12 @@ class NeuralPolicy(Policy):
         self._lo, self._hi = lo.tolist(), hi.tolist()
         self._fallback = fallback or RulePolicy(vehicle)
         self._build_fast_path()
+        self._build_ood_detector(ood)
         self._build_battery_model()
         self.fallbacks = 0
         """Steps decided by the rule because an input was out of range (since the last reset)."""
+        self.fallbacks_by_cause = {"box": 0, "distance": 0}
+        """The fallbacks by what flagged them: a feature outside the box, or the distance."""
         self.projections = 0
         """Steps where the safety layer moved u for the battery's power or SOC bounds."""
 
@@ -164,6 +172,42 @@ class NeuralPolicy(Policy):
     def network_output(self, x: np.ndarray) -> np.ndarray:
         """The whole sequence u(k) .. u(k+N-1) for raw features (rows), no safety layer."""
         return self.network.forward(x)
+
+    def _build_ood_detector(self, ood: str | None) -> None:
+        recorded = self.network.info.get("ood")
+        method = ood or (recorded.get("method") if isinstance(recorded, dict) else None) or "box"
+        if method not in ("box", "mahalanobis"):
+            raise InputError(f"ood {method!r}: 'box' or 'mahalanobis'")
+        self.ood_method = method
+        self._distance: np.ndarray | None = None
+        self._distance_out = np.empty(0)
+        self.distance_threshold = float("inf")
+        if method == "mahalanobis":
+            threshold = recorded.get("threshold") if isinstance(recorded, dict) else None
+            if self.network.ood_mean is None or threshold is None:
+                raise InputError(
+                    f"{self.policy_dir}: ood 'mahalanobis' needs a policy trained with its detector"
+                )
+            self._distance = np.ascontiguousarray(self.network.folded_distance())
+            self._distance_out = np.empty(self._distance.shape[0])
+            self.distance_threshold = float(threshold)
+
+    @property
+    def distance_guard(self) -> tuple[np.ndarray, float] | None:
+        """([A | a], threshold) with the squared distance |A x + a|^2 of raw features x, or None
+        for the box alone."""
+        if self._distance is None:
+            return None
+        return self._distance.copy(), self.distance_threshold
+
+    def distance_sq(self, x: np.ndarray) -> float:
+        """Squared Mahalanobis distance of raw features ``x`` (the per-step path's form)."""
+        if self._distance is None:
+            raise InputError("the policy's ood detector is the box alone")
+        if x is not self._x:
+            self._x[:] = x
+        np.dot(self._distance, self._x_buffer, out=self._distance_out)
+        return float(np.dot(self._distance_out, self._distance_out))
 
     # -- safety layer ----------------------------------------------------------------------------
 
@@ -239,6 +283,7 @@ class NeuralPolicy(Policy):
     def reset(self) -> None:
         """Zero the fallback and projection counts and reset the fallback rule."""
         self.fallbacks = 0
+        self.fallbacks_by_cause = {"box": 0, "distance": 0}
         self.projections = 0
         self._fallback.reset()
 
@@ -256,8 +301,14 @@ class NeuralPolicy(Policy):
         if not obs.moving or obs.demand_torque_nm <= 0.0:
             return _ENGINE_ONLY
         x = self.features(obs, self._x)
+        cause = None
         if self.out_of_range(x):
+            cause = "box"
+        elif self._distance is not None and self.distance_sq(x) > self.distance_threshold:
+            cause = "distance"
+        if cause is not None:
             self.fallbacks += 1
+            self.fallbacks_by_cause[cause] += 1
             return Decision(self.safe_split(self._fallback.decide(obs).u, obs), fallback=True)
         return Decision(self.safe_split(self.network_u0(x), obs))
 
@@ -272,8 +323,12 @@ class NeuralPolicy(Policy):
             "horizon": self.network.horizon,
             "hidden_layers": self.network.hidden_layers,
             "ood_margin": self.ood_margin,
+            "ood": self.ood_method,
+            "ood_distance_threshold": None if self._distance is None else self.distance_threshold,
             "training_data_hash": data.get("hash") if isinstance(data, dict) else None,
             "out_of_range_fallbacks": self.fallbacks,
+            "fallbacks_box": self.fallbacks_by_cause["box"],
+            "fallbacks_distance": self.fallbacks_by_cause["distance"],
             "safety_projections": self.projections,
             "fallback_strategy": self._fallback.name,
         }

@@ -70,6 +70,22 @@ static double safe_split(double u, const pil_obs *obs)
     return good;
 }
 
+#if PIL_DNN_DISTANCE_GUARD
+/* NeuralPolicy.distance_sq above its threshold: a combination of inputs the data never held */
+static int too_far(const double *x)
+{
+    double d2 = 0.0;
+    int i, j;
+    for (i = 0; i < PIL_DNN_N_FEATURES; ++i) {
+        const double *row = pil_dnn_distance + i * (PIL_DNN_N_FEATURES + 1);
+        double v = row[PIL_DNN_N_FEATURES];
+        for (j = 0; j < PIL_DNN_N_FEATURES; ++j) v += row[j] * x[j];
+        d2 += v * v;
+    }
+    return d2 > PIL_DNN_DISTANCE_THRESHOLD;
+}
+#endif
+
 void pil_controller_reset(void) {}
 
 void pil_controller_step(const pil_obs *obs, pil_decision *decision)
@@ -88,6 +104,9 @@ void pil_controller_step(const pil_obs *obs, pil_decision *decision)
         x[i] = v;
         if (!(pil_dnn_lower[i] <= v && v <= pil_dnn_upper[i])) outside = 1;
     }
+#if PIL_DNN_DISTANCE_GUARD
+    if (!outside) outside = too_far(x);
+#endif
     if (outside) {
         decision->u = safe_split(pil_rule_decide(obs), obs);
         decision->fallback = 1.0;
