@@ -382,7 +382,7 @@ LEAVES = list(_numeric_leaves(tomllib.loads(TEXT)))
 
 
 def test_every_number_of_the_file_is_checked_for_nan(tmp_path):
-    assert len(LEAVES) == 39  # every numeric key of default_vehicle.toml
+    assert len(LEAVES) == 42  # every numeric key of default_vehicle.toml
     for path, index in LEAVES:
         data = tomllib.loads(TEXT)
         table = data

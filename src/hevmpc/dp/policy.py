@@ -92,3 +92,15 @@ class DpPolicy(Policy):
                 }
             ),
         }
+
+
+def dp_policy(
+    vehicle: Vehicle, cycle: Cycle | None = None, soc0: float | None = None, **options: object
+) -> Policy:
+    """``--strategy dp`` for any vehicle: the paper operation's ``DpPolicy``, or ``FullDpPolicy``
+    (SOC x engine state) for a vehicle in full operation."""
+    if vehicle.params.operation.mode == "full":
+        from hevmpc.dp.full import FullDpPolicy
+
+        return FullDpPolicy(vehicle, cycle, soc0, **options)  # type: ignore[arg-type]
+    return DpPolicy(vehicle, cycle, soc0, **options)  # type: ignore[arg-type]

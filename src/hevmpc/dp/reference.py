@@ -25,6 +25,7 @@ from typing import Any
 
 from hevmpc import __version__
 from hevmpc.cycles.cycle import Cycle
+from hevmpc.dp.full import FullDpInfeasibleError, FullDpProblem
 from hevmpc.dp.settings import DpSettings, default_dp_settings, with_overrides
 from hevmpc.dp.solver import DpInfeasibleError, DpProblem
 from hevmpc.vehicle.vehicle import Vehicle
@@ -61,9 +62,22 @@ class DpReference:
         }
 
 
-def reference_settings(settings: DpSettings | None = None) -> DpSettings:
-    """The DP settings of a reference: the given (or default) grid on the plant, final SOC hard."""
-    return with_overrides(settings or default_dp_settings(), model="plant", final_soc_method="hard")
+FULL_REFERENCE_PENALTY = 10.0
+"""Full operation: the final SOC is held by a steep penalty instead of the hard condition. The
+full DP has no boundary line, so a hard target is kept conservatively by one grid cell per step
+and overshoots it (UDDS, target 0.599 at 401 points: ends at 0.6053, +1.2 % fuel); x10 ends
+within 0.002 of it (docs/dp.md, "Full operation")."""
+
+
+def reference_settings(settings: DpSettings | None = None, vehicle: Vehicle | None = None) -> DpSettings:
+    """The DP settings of a reference: the given (or default) grid on the plant, final SOC hard
+    (in full operation a steep penalty, ``FULL_REFERENCE_PENALTY``)."""
+    base = settings or default_dp_settings()
+    if vehicle is not None and vehicle.params.operation.mode == "full":
+        return with_overrides(
+            base, model="plant", final_soc_method="penalty", penalty_factor=FULL_REFERENCE_PENALTY
+        )
+    return with_overrides(base, model="plant", final_soc_method="hard")
 
 
 def cache_dir() -> Path:
@@ -89,7 +103,7 @@ def reference_key(
     """Cache key of a reference: a hash of the dp and vehicle sources, parameters, cycle, SOCs and grid."""
     digest = hashlib.sha256()
     digest.update(_source_hash().encode())
-    digest.update(json.dumps(vehicle.params.model_dump(mode="json"), sort_keys=True).encode())
+    digest.update(vehicle.content_hash.encode())
     for values in (cycle.time_s, cycle.speed_mps, cycle.grade_pct):
         digest.update(values.tobytes())
     digest.update(json.dumps([repr(float(soc0)), repr(float(soc_target))]).encode())
@@ -128,19 +142,19 @@ def dp_references(
 ) -> list[DpReference | None]:
     """The reference for each final SOC in ``targets`` (None where no split sequence reaches it,
     e.g. after a run that left the SOC bounds). The cycle's tables are built once."""
-    s = reference_settings(settings)
+    s = reference_settings(settings, vehicle)
     out: list[DpReference | None] = []
-    problem: DpProblem | None = None
+    problem: DpProblem | FullDpProblem | None = None
     for target in targets:
         key = reference_key(vehicle, cycle, soc0, target, s)
         cached = _read_cache(key) if use_cache else None
         if cached is not None:
             out.append(cached)
             continue
-        problem = problem or DpProblem(vehicle, cycle, s)
+        problem = problem or _problem(vehicle, cycle, s)
         try:
             result = problem.solve(soc0, soc_target=target)
-        except DpInfeasibleError:
+        except (DpInfeasibleError, FullDpInfeasibleError):
             out.append(None)
             continue
         reference = DpReference(
@@ -155,6 +169,13 @@ def dp_references(
             _write_cache(key, reference)
         out.append(reference)
     return out
+
+
+def _problem(vehicle: Vehicle, cycle: Cycle, settings: DpSettings) -> DpProblem | FullDpProblem:
+    """The DP of the vehicle's operation: SOC only (the paper's), or SOC x engine state (full)."""
+    if vehicle.params.operation.mode == "full":
+        return FullDpProblem(vehicle, cycle, settings)
+    return DpProblem(vehicle, cycle, settings)
 
 
 def dp_reference(

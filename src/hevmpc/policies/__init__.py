@@ -18,7 +18,7 @@ _REGISTRY: dict[str, str] = {
     "aecms": "hevmpc.policies.aecms:AecmsPolicy",
     "nmpc": "hevmpc.policies.nmpc:NmpcPolicy",
     "dnn": "hevmpc.policies.neural:NeuralPolicy",
-    "dp": "hevmpc.dp.policy:DpPolicy",
+    "dp": "hevmpc.dp.policy:dp_policy",
 }
 
 

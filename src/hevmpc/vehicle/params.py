@@ -22,12 +22,9 @@ from pydantic import (
     AfterValidator,
     BaseModel,
     ConfigDict,
-    SerializationInfo,
-    SerializerFunctionWrapHandler,
     Strict,
     ValidationInfo,
     field_validator,
-    model_serializer,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -411,8 +408,9 @@ class Operation(_Frozen):
 
 
 PAPER_OPERATION = Operation()
-"""The paper's operation with the defaults: left out of the parameters' JSON (the content hash),
-so a vehicle file without an ``[operation]`` section hashes as it did before the section existed."""
+"""The paper's operation with the defaults: left out of ``Vehicle.content_hash``, so a vehicle that
+runs as the paper does hashes as it did before the section existed (its lambdas and policies
+still match)."""
 
 
 class VehicleParams(_Frozen):
@@ -428,18 +426,6 @@ class VehicleParams(_Frozen):
     economics: Economics
     operation: Operation = PAPER_OPERATION
     """Paper or full-hybrid operation (optional section; default the paper's)."""
-
-    @model_serializer(mode="wrap")
-    def _without_paper_operation(
-        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
-    ) -> dict[str, Any]:
-        # JSON (what ``Vehicle.content_hash`` and the DP reference's cache key read) leaves out the
-        # paper operation with its defaults: lambdas and policies made before the section existed
-        # still match the default vehicle. Python dumps (``Vehicle.with_params``) keep it.
-        data: dict[str, Any] = handler(self)
-        if info.mode_is_json() and self.operation == PAPER_OPERATION:
-            data.pop("operation", None)
-        return data
 
     @field_validator("name")
     @classmethod

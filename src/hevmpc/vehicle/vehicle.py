@@ -110,7 +110,12 @@ class Vehicle:
     @cached_property
     def content_hash(self) -> str:
         """SHA-256 of the validated parameters (what a lambda, policy or dataset was made for)."""
-        text = json.dumps(self.params.model_dump(mode="json"), sort_keys=True)
+        from hevmpc.vehicle.params import PAPER_OPERATION
+
+        data = self.params.model_dump(mode="json")
+        if self.params.operation == PAPER_OPERATION:  # as before the [operation] section existed
+            data.pop("operation")
+        text = json.dumps(data, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
 
     @property
