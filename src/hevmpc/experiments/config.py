@@ -71,6 +71,8 @@ class TrainConfig(_Section):
     """The network's inputs: the paper's (SOC, previewed accelerations) or all the dataset has."""
     quick: bool
     """Small structure search and few epochs."""
+    ood: Literal["box", "mahalanobis"]
+    """The policy's out-of-distribution detector (``default_train.toml`` ``[policy] ood``)."""
     seed: int
 
 

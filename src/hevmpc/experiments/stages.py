@@ -135,9 +135,13 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train
+    detector = f"[policy]\nood = {json.dumps(c.ood)}\n"
+    settings = ctx.out_dir / "train_settings.toml"
+    settings.write_text(detector)
     policy = train_policy(
         ctx.inputs["collect"] / DATASET_DIR,
         ctx.out_dir / POLICY_DIR,
+        config=settings,
         quick=c.quick,
         seed=c.seed,
         features=c.features,
@@ -147,7 +151,7 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     chosen = policy["hyperparameters"]["chosen_neurons"]
     for seed in ctx.config.ablation.dnn_seeds:
         fixed = ctx.out_dir / f"structure_seed{seed}.toml"
-        fixed.write_text(f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n")
+        fixed.write_text(f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n\n{detector}")
         extra = train_policy(
             ctx.inputs["collect"] / DATASET_DIR,
             ctx.out_dir / f"{POLICY_DIR}_seed{seed}",
