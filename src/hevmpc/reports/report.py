@@ -34,8 +34,11 @@ PAPER = {
 CAPTIONS = {
     "drives": "The route's drives: speed against distance, trained and untrained conditions.",
     "costtogo": "Paper Fig. 3a: the DP cost-to-go J_k(SOC) on the averaged trained drive.",
-    "lambda": "Paper Fig. 3b: dJ/dSOC averaged over time (Eq. 6) and its fits (Eq. 7); the NMPC's "
-    "lambda is the co-state along the trained drives' optima (Table 'Equivalence factor').",
+    "lambda": "Paper Fig. 3b: dJ/dSOC averaged over time (Eq. 6) and its fits (Eq. 7), the paper's "
+    "recipe; the NMPC's lambda is the co-state along the trained drives' optima (the 'NMPC lambda' line).",
+    "error_histogram": "The network's error on the test drives' samples, against the NMPC's sequences.",
+    "learning_curves": "Training and validation error by epoch of the chosen network.",
+    "structure_search": "The paper's structure search: validation error of each structure and training.",
     "fig_drive_trained": "A trained drive: speed, SOC, cumulative fuel and split of every strategy.",
     "fig_drive_untrained": "An untrained drive: speed, SOC, cumulative fuel and split of every strategy.",
     "fig_engine_points_trained": "Engine operating points on the fuel-rate map, trained drive.",
@@ -357,22 +360,17 @@ def opening(results: list[dict[str, Any]], quick: bool) -> str:
             ),
             key=lambda x: x[1],
         )
-        cs = sum(
-            bool(r.get("charge_sustaining"))
-            for lab in sets[drive_set]
-            for r in sets[drive_set][lab]
-            if lab != "dp"
+        held = ", ".join(
+            f"{label} {sum(bool(r.get('charge_sustaining')) for r in sets[drive_set][label])}"
+            f"/{len(sets[drive_set][label])}"
+            for label, _ in ranked
         )
-        total = sum(len(sets[drive_set][lab]) for lab in sets[drive_set] if lab != "dp")
-        parts.append(
-            f"{drive_set.capitalize()}: "
-            + ", ".join(f"{label} {g:+.2f} %" for label, g in ranked)
-            + f" above the DP; {cs} of {total} runs charge-sustaining."
-        )
+        gaps = ", ".join(f"{label} {g:+.3f} %" for label, g in ranked)
+        parts.append(f"{drive_set.capitalize()}: {gaps} above the DP; charge-sustaining runs: {held}.")
     n1, n10 = _mean_gap(results, None, "nmpc N=1"), _mean_gap(results, None, "nmpc")
     if n1 is not None and n10 is not None:
         parts.append(
-            f"Preview: over all drives the NMPC is {n1:+.2f} % above the DP at N = 1, {n10:+.2f} % at N = 10."
+            f"Preview: over all drives the NMPC is {n1:+.3f} % above the DP at N = 1, {n10:+.3f} % at N = 10."
         )
     text = " ".join(parts)
     if quick:
