@@ -158,6 +158,22 @@ def simulate(
         ),
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
+    preview: Annotated[
+        str,
+        typer.Option(
+            "--preview",
+            help="What the strategy is told of the next N steps: perfect (the cycle's true future), "
+            "constant, decay or markov (forecasts from the past only).",
+        ),
+    ] = "perfect",
+    predictor: Annotated[
+        Path | None,
+        typer.Option(
+            "--predictor",
+            help="Predictor folder (hevmpc predict fit) for --preview markov or decay; default: the "
+            "one shipped for the default route.",
+        ),
+    ] = None,
 ) -> None:
     """Simulate one strategy on one cycle; write trace.csv and summary.json."""
     from hevmpc.cycles.registry import resolve_cycle
@@ -214,8 +230,11 @@ def simulate(
         options["cycle"] = drive
         if soc0 is not None:
             options["soc0"] = soc0
+    from hevmpc.preview import make_forecaster
+
+    forecaster = make_forecaster(preview, predictor)
     pol = make_policy(strategy, veh, **options)
-    trajectory = run(drive, pol, soc0=soc0, horizon=horizon)
+    trajectory = run(drive, pol, soc0=soc0, horizon=horizon, preview=forecaster or preview)
     if dp_reference:
         from hevmpc.dp.reference import dp_reference as reference_of
 
@@ -280,6 +299,7 @@ def _register_optional_commands() -> None:
     from hevmpc.export.cli import export_command
     from hevmpc.learn.cli import train_command
     from hevmpc.pil.cli import pil_command
+    from hevmpc.preview.cli import predict_app
 
     app.command("dp")(dp_command)
     app.command("collect")(collect_command)
@@ -287,6 +307,7 @@ def _register_optional_commands() -> None:
     app.command("export")(export_command)
     app.command("pil")(pil_command)
     app.add_typer(route_app, name="route", help="Repeated-route drives with the SUMO traffic simulator.")
+    app.add_typer(predict_app, name="predict", help="Forecasters of the preview (imperfect preview).")
 
 
 _register_optional_commands()

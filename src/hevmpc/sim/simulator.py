@@ -1,10 +1,12 @@
 """The one closed-loop simulator: every strategy runs through ``simulate``.
 
-Each step: build the observation (SOC, the step's demand, and a perfect preview of the next
-``horizon`` steps), time the strategy's decision with ``perf_counter_ns``, step the plant with the
-decision's split and engine state (and the engine's running time so far, which the plant's
-minimum on-time needs), record.
-The preview past the end of the cycle is padded with standstill, which is what follows a cycle.
+Each step: build the observation (SOC, the step's demand, and a preview of the next ``horizon``
+steps: the cycle's true future, or a forecast made only from the past, ``hevmpc.preview``),
+time the strategy's decision with ``perf_counter_ns``, step the plant with the decision's split
+and engine state (and the engine's running time so far, which the plant's minimum on-time
+needs), record.
+The perfect preview past the end of the cycle is padded with standstill, which is what follows a
+cycle; a forecast does not know where the cycle ends.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.policies.base import Observation, Policy, Preview
+from hevmpc.preview import PERFECT, Forecaster, forecast_preview, make_forecaster
 from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
 from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
@@ -52,10 +55,13 @@ def simulate(
     soc0: float | None = None,
     horizon: int | None = None,
     vehicle: Vehicle | None = None,
+    preview: Forecaster | str = PERFECT,
 ) -> Trajectory:
-    """Run ``policy`` in closed loop on ``cycle`` from ``soc0`` (default SOC_ref), with a perfect
-    preview of ``horizon`` steps (default: what the policy declares, ``policy.preview_steps``),
-    on ``vehicle`` (default the policy's); the whole trace."""
+    """Run ``policy`` in closed loop on ``cycle`` from ``soc0`` (default SOC_ref), with a preview
+    of ``horizon`` steps (default: what the policy declares, ``policy.preview_steps``), on
+    ``vehicle`` (default the policy's); the whole trace. ``preview``: ``"perfect"`` (the cycle's
+    true future), a forecaster or a kind (``hevmpc.preview.make_forecaster``), whose forecast
+    the observation's preview is made of; the plant drives the true cycle either way."""
     vehicle = vehicle or policy.vehicle
     battery = vehicle.params.battery
     soc = battery.soc_reference if soc0 is None else float(soc0)
@@ -70,7 +76,13 @@ def simulate(
     demand = vehicle.demand(cycle)
     plant = Plant(vehicle)
     drive = plant.prepare(demand)
-    windows = preview_windows(demand, horizon)
+    forecaster = make_forecaster(preview) if isinstance(preview, str) else preview
+    rmse_mps = None
+    if forecaster is None:
+        windows = preview_windows(demand, horizon)
+    else:
+        forecast = forecast_preview(vehicle, cycle, forecaster, horizon, _PREVIEW_FIELDS)
+        windows, rmse_mps = forecast.windows, forecast.rmse_mps
     speed = demand.speed_mps.tolist()
     accel = demand.accel_mps2.tolist()
     te_max = demand.engine_max_torque_nm.tolist()
@@ -112,6 +124,8 @@ def simulate(
         sample_time_s=cycle.sample_time_s,
         distance_km=cycle.distance_km,
         policy_settings=policy.describe(),
+        preview=PERFECT if forecaster is None else forecaster.kind,
+        preview_rmse_mps=rmse_mps,
     )
 
 

@@ -137,6 +137,11 @@ class Trajectory:
     policy_settings: dict[str, object] = field(default_factory=dict)
     extra_summary: dict[str, Any] = field(default_factory=dict)
     """Keys added to ``summary()`` by the caller (the DP reference's ``dp_eq_fuel_kg``, ...)."""
+    preview: str = "perfect"
+    """The kind of preview the policy was given (SPEC "Preview")."""
+    preview_rmse_mps: list[float] | None = None
+    """For a forecast: the speed RMSE of each horizon element over the drive (element 0 is the
+    current step, exact); None for the perfect preview."""
 
     @property
     def steps(self) -> int:
@@ -190,6 +195,8 @@ class Trajectory:
             "fallbacks": int(np.sum(self.columns["fallback"])),
             "constraint_violations": int(np.sum(self.columns["violation"])),
             "overrides": int(np.sum(self.columns["override"])),
+            "preview": self.preview,
+            **({"preview_rmse_mps": self.preview_rmse_mps} if self.preview_rmse_mps is not None else {}),
             **self._engine_summary(),
             "policy": self.policy_settings,
             "vehicle": {
@@ -255,4 +262,6 @@ class Trajectory:
             sample_time_s=summary["vehicle"]["sample_time_s"],
             distance_km=summary["distance_km"],
             policy_settings=summary.get("policy", {}),
+            preview=summary.get("preview", "perfect"),
+            preview_rmse_mps=summary.get("preview_rmse_mps"),
         )

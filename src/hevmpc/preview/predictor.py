@@ -1,0 +1,215 @@
+"""Predictor folders, the shipped predictor, forecasters by kind, and the forecast preview.
+
+A predictor folder (``hevmpc predict fit``) holds ``predictor.json``: the kind (``markov`` or
+``decay``), the route and sample time it was fitted for, the drives, and the fitted numbers (a
+chain's counts as sparse ``[speed bin, accel bin, next accel bin, count]`` rows). A forecaster is
+refused (``InputError``) for a vehicle of another sample time or a route drive of another route.
+The package ships one for the default route (``default_markov.json``), fitted on the built-in
+trained drives ``route-trained-01 .. 06`` (regenerate: ``hevmpc predict fit --kind markov
+--out DIR`` and copy ``DIR/predictor.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.errors import InputError
+from hevmpc.preview.forecasters import (
+    ConstantForecaster,
+    DecayForecaster,
+    FloatArray,
+    Forecaster,
+    MarkovBins,
+    MarkovChain,
+    MarkovForecaster,
+    forecast_drive,
+    forecast_rmse_mps,
+)
+from hevmpc.vehicle.vehicle import Vehicle
+
+PERFECT = "perfect"
+PREVIEW_KINDS = (PERFECT, "constant", "decay", "markov")
+FITTED_KINDS = ("markov", "decay")
+PREDICTOR_FILE = "predictor.json"
+FORMAT = "hevmpc-predictor-1"
+SHIPPED = "default_markov.json"
+_ROUTE_SOURCE = re.compile(r"SUMO drive of route (\S+)")
+
+
+def route_of(cycle: Cycle) -> str | None:
+    """The route a drive was made on (route drives name it in their source), else None."""
+    match = _ROUTE_SOURCE.search(cycle.source)
+    return match.group(1) if match else None
+
+
+def predictor_data(forecaster: DecayForecaster | MarkovForecaster) -> dict[str, Any]:
+    """The JSON of a fitted forecaster (what ``save_predictor`` writes)."""
+    if isinstance(forecaster, MarkovForecaster):
+        c = forecaster.chain
+        nz = np.argwhere(c.counts > 0)
+        return {
+            "format": FORMAT,
+            "kind": "markov",
+            "route": c.route,
+            "sample_time_s": c.sample_time_s,
+            "drives": c.drives,
+            "bins": asdict(c.bins),
+            "time_constant_s": c.time_constant_s,
+            "counts": [[int(s), int(i), int(j), int(c.counts[s, i, j])] for s, i, j in nz],
+            "sum_next_accel": [
+                [int(s), int(i), round(float(c.sum_next_accel[s, i]), 6)]
+                for s, i in np.argwhere(c.counts.sum(axis=2) > 0)
+            ],
+        }
+    p = forecaster.provenance
+    return {
+        "format": FORMAT,
+        "kind": "decay",
+        "route": p.get("route"),
+        "sample_time_s": p.get("sample_time_s"),
+        "drives": p.get("drives", []),
+        "horizon_fitted": p.get("horizon_fitted"),
+        "time_constant_s": forecaster.time_constant_s,
+    }
+
+
+def save_predictor(forecaster: DecayForecaster | MarkovForecaster, out_dir: str | Path) -> Path:
+    """Write ``predictor.json`` into ``out_dir``."""
+    path = Path(out_dir) / PREDICTOR_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(predictor_data(forecaster), separators=(",", ":")) + "\n")
+    return path
+
+
+def _from_data(data: Any, label: str, *, sample: bool, seed: int) -> DecayForecaster | MarkovForecaster:
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise InputError(f"{label}: not a predictor (format is not {FORMAT!r})")
+    try:
+        kind = data["kind"]
+        dt = float(data["sample_time_s"])
+        route = data.get("route")
+        if kind == "decay":
+            return DecayForecaster(
+                float(data["time_constant_s"]),
+                sample_time_s=dt,
+                route=route,
+                horizon_fitted=data.get("horizon_fitted"),
+                drives=list(data.get("drives", [])),
+            )
+        if kind != "markov":
+            raise InputError(f"{label}: kind {kind!r} is not one of {', '.join(FITTED_KINDS)}")
+        bins = MarkovBins(**data["bins"])
+        counts = np.zeros((bins.n_speed, bins.n_accel, bins.n_accel), dtype=np.int64)
+        for s, i, j, n in data["counts"]:
+            counts[s, i, j] = n
+        sums = np.zeros((bins.n_speed, bins.n_accel))
+        for s, i, x in data["sum_next_accel"]:
+            sums[s, i] = x
+        if (counts < 0).any() or not np.isfinite(sums).all() or not dt > 0:
+            raise ValueError("negative count, non-finite sum or sample time")
+        chain = MarkovChain(
+            bins, counts, sums, float(data["time_constant_s"]), dt, route, list(data["drives"])
+        )
+        return MarkovForecaster(chain, sample=sample, seed=seed)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise InputError(f"{label}: malformed predictor ({type(exc).__name__}: {exc})") from None
+
+
+def load_predictor(
+    path: str | Path, *, sample: bool = False, seed: int = 0
+) -> DecayForecaster | MarkovForecaster:
+    """A forecaster from a predictor folder (or its ``predictor.json``)."""
+    path = Path(path)
+    file = path / PREDICTOR_FILE if path.is_dir() else path
+    try:
+        data = json.loads(file.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no {PREDICTOR_FILE} (not a predictor folder)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{file}: cannot read predictor ({exc})") from None
+    return _from_data(data, str(file), sample=sample, seed=seed)
+
+
+def shipped_predictor(*, sample: bool = False, seed: int = 0) -> MarkovForecaster:
+    """The Markov forecaster shipped for the default route."""
+    text = resources.files("hevmpc.preview").joinpath(SHIPPED).read_text()
+    forecaster = _from_data(json.loads(text), f"hevmpc/preview/{SHIPPED}", sample=sample, seed=seed)
+    assert isinstance(forecaster, MarkovForecaster)
+    return forecaster
+
+
+def make_forecaster(
+    kind: str, predictor: str | Path | None = None, *, sample: bool = False, seed: int = 0
+) -> Forecaster | None:
+    """The forecaster of a kind (None for ``perfect``): ``markov`` and ``decay`` from
+    ``predictor`` when given, else the shipped chain / the documented default time constant."""
+    if kind not in PREVIEW_KINDS:
+        raise InputError(f"preview {kind!r}: not one of {', '.join(PREVIEW_KINDS)}")
+    if predictor is not None and kind not in FITTED_KINDS:
+        raise InputError(
+            f"a predictor does not apply to preview {kind!r} (only to {', '.join(FITTED_KINDS)})"
+        )
+    if kind == PERFECT:
+        return None
+    if kind == "constant":
+        return ConstantForecaster()
+    if predictor is not None:
+        forecaster = load_predictor(predictor, sample=sample, seed=seed)
+        if forecaster.kind != kind:
+            raise InputError(f"{predictor}: a {forecaster.kind} predictor, not a {kind} one")
+        return forecaster
+    return DecayForecaster() if kind == "decay" else shipped_predictor(sample=sample, seed=seed)
+
+
+def check_forecaster(forecaster: Forecaster, vehicle: Vehicle, cycle: Cycle) -> None:
+    """Refuse a forecaster fitted for another sample time, or another route than the drive's."""
+    dt = forecaster.sample_time_s
+    if dt is not None and abs(float(dt) - vehicle.sample_time_s) > 1e-12:
+        raise InputError(
+            f"{forecaster.kind} predictor fitted for a sample time of {dt} s, the vehicle's is "
+            f"{vehicle.sample_time_s} s"
+        )
+    drive_route = route_of(cycle)
+    if forecaster.route is not None and drive_route is not None and drive_route != forecaster.route:
+        raise InputError(
+            f"{forecaster.kind} predictor fitted on route {forecaster.route!r}, drive {cycle.name!r} "
+            f"is on route {drive_route!r}"
+        )
+
+
+@dataclass(frozen=True)
+class ForecastPreview:
+    """The preview windows a forecast makes (as ``hevmpc.sim.simulator.preview_windows``) and
+    its speed RMSE by horizon element."""
+
+    windows: dict[str, np.ndarray]
+    rmse_mps: list[float]
+
+
+def forecast_preview(
+    vehicle: Vehicle, cycle: Cycle, forecaster: Forecaster, horizon: int, fields: tuple[str, ...]
+) -> ForecastPreview:
+    """Each step's forecast through ``Vehicle.demand_from_speed`` (the grade held at the
+    current step's: no kind forecasts the road), as (n_steps, N) windows of ``fields``."""
+    check_forecaster(forecaster, vehicle, cycle)
+    speed, accel = forecast_drive(forecaster, cycle, horizon, route_known=route_of(cycle) is not None)
+    grade_now = 0.5 * (cycle.grade_pct[1:] + cycle.grade_pct[:-1])
+    grade: FloatArray = np.repeat(grade_now[:, None], horizon, axis=1)
+    demand = vehicle.demand_from_speed(speed.ravel(), accel.ravel(), grade.ravel(), cycle)
+    shape = speed.shape
+    windows = {}
+    for name in fields:
+        values = np.asarray(getattr(demand, name)).reshape(shape)
+        values.setflags(write=False)
+        windows[name] = values
+    return ForecastPreview(windows, forecast_rmse_mps(speed, cycle))
