@@ -95,13 +95,15 @@ def format_report(report: dict) -> str:
     emulated = " (emulated)" if report["emulated"] else ""
     lines = [
         f"PIL on {report['target']}{emulated}, cycle {report['cycle']}, {report['steps']} steps",
-        f"{'strategy':<9}{'status':<9}{'target us min/mean/max':>30}{'instructions min/mean/max':>30}"
-        f"{'host us mean':>14}  same as host / python",
+        # two spaces before every column: a wide value never runs into its neighbour
+        f"{'strategy':<9}  {'status':<8}  {'target us min/mean/max':>28}  {'instructions min/mean/max':>28}"
+        f"  {'host us mean':>12}  same as host / python",
     ]
     for name, s in report["strategies"].items():
         host = f"{s['host_us_mean']:.3g}" if "host_us_mean" in s else "-"
         lines.append(
-            f"{name:<9}{s['status']:<9}{_range(s, 'us', '.4g'):>30}{_range(s, 'instructions', '.6g'):>30}"
-            f"{host:>14}  {s['matches_host']} / {s['matches_python']}"
+            f"{name:<9}  {s['status']:<8}  {_range(s, 'us', '.4g'):>28}  "
+            f"{_range(s, 'instructions', '.6g'):>28}"
+            f"  {host:>12}  {s['matches_host']} / {s['matches_python']}"
         )
     return "\n".join(lines)
