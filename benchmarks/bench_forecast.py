@@ -1,0 +1,156 @@
+"""Forecast step cost: one forecaster call (the next N steps' speed and acceleration from the
+samples seen so far), timed per step with ``perf_counter_ns`` over a drive.
+
+Goal (issue 17): the ``markov`` forecast at most 20 us median per step (N = 10). Also reported:
+the whole forecast preview of the drive (every step's forecast plus the demand, shaft speeds and
+limits through ``Vehicle.demand_from_speed``, done once before the closed loop), per step.
+
+``--study`` prints instead the measurements of docs/preview.md: the forecasts' speed RMSE by
+horizon step on the built-in trained and untrained drives and the standard cycles (pooled over
+each set's steps), and the NMPC (N = 10) with each preview on route-untrained-01, -02 and UDDS:
+fuel against the DP held to the run's own final SOC, violations and fallbacks.
+
+    .venv/bin/python benchmarks/bench_forecast.py [--cycle route-untrained-01] [--horizon 10]
+                                                  [--repeats 3] [--study]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from hevmpc.cycles.registry import resolve_cycle
+from hevmpc.preview import (
+    ConstantForecaster,
+    DecayForecaster,
+    Forecaster,
+    forecast_preview,
+    shipped_predictor,
+)
+from hevmpc.sim.simulator import _PREVIEW_FIELDS
+from hevmpc.vehicle.vehicle import Vehicle
+
+GOAL_MARKOV_US = 20.0
+
+
+def step_costs_us(forecaster: Forecaster, speed: np.ndarray, horizon: int, dt: float) -> np.ndarray:
+    forecaster.reset()
+    out = np.empty(len(speed) - 1)
+    for k in range(len(speed) - 1):
+        seen = speed[: k + 2]
+        t0 = time.perf_counter_ns()
+        forecaster.forecast(seen, horizon, dt)
+        out[k] = (time.perf_counter_ns() - t0) / 1000.0
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycle", default="route-untrained-01")
+    parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--study", action="store_true", help="RMSE and closed-loop tables instead")
+    args = parser.parse_args()
+    if args.study:
+        study(args.horizon)
+        return
+    vehicle = Vehicle.default()
+    cycle = resolve_cycle(args.cycle)
+    dt = float(cycle.sample_time_s)
+    print(f"{platform.processor() or platform.machine()}, Python {platform.python_version()}")
+    print(f"{cycle.name}: {cycle.n_steps} steps, N = {args.horizon}, best of {args.repeats} drives")
+    print(f"{'forecaster':<18} {'median_us':>9} {'p99_us':>8} {'preview_us_per_step':>20}")
+    kinds: list[tuple[str, Forecaster]] = [
+        ("constant", ConstantForecaster()),
+        ("decay", DecayForecaster()),
+        ("markov", shipped_predictor()),
+        ("markov (sampled)", shipped_predictor(sample=True, seed=0)),
+    ]
+    verdict = ""
+    for label, forecaster in kinds:
+        runs = [step_costs_us(forecaster, cycle.speed_mps, args.horizon, dt) for _ in range(args.repeats)]
+        best = min(runs, key=lambda r: float(np.median(r)))
+        whole = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            forecast_preview(vehicle, cycle, forecaster, args.horizon, _PREVIEW_FIELDS)
+            whole.append((time.perf_counter() - t0) / cycle.n_steps * 1e6)
+        median = float(np.median(best))
+        print(
+            f"{label:<18} {median:>9.2f} {float(np.percentile(best, 99)):>8.2f} "
+            f"{statistics.median(whole):>20.1f}"
+        )
+        if label == "markov":
+            verdict = (
+                f"markov median {median:.2f} us: {'within' if median <= GOAL_MARKOV_US else 'ABOVE'} the goal"
+            )
+    print(f"{verdict} of {GOAL_MARKOV_US:g} us")
+
+
+def _previews() -> list[tuple[str, Forecaster | None]]:
+    return [
+        ("perfect", None),
+        ("constant", ConstantForecaster()),
+        ("decay", DecayForecaster()),
+        ("markov", shipped_predictor()),
+        ("markov-sampled", shipped_predictor(sample=True, seed=0)),
+    ]
+
+
+def study(horizon: int) -> None:
+    from hevmpc.dp.reference import dp_reference
+    from hevmpc.policies import make_policy
+    from hevmpc.preview import forecast_drive
+    from hevmpc.preview.forecasters import true_future
+    from hevmpc.sim.simulator import simulate
+
+    sets = {
+        "trained (route-trained-01..06)": [f"route-trained-{i:02d}" for i in range(1, 7)],
+        "untrained (route-untrained-01..02)": ["route-untrained-01", "route-untrained-02"],
+        "standard (udds, hwfet, wltc3)": ["udds", "hwfet", "wltc3"],
+    }
+    print(f"speed RMSE (m/s) by horizon step j = 1 .. {horizon - 1} (j = 0 is exact), N = {horizon}")
+    for label, names in sets.items():
+        cycles = [resolve_cycle(n) for n in names]
+        print(label)
+        for kind, forecaster in _previews()[1:]:
+            assert forecaster is not None
+            sq = np.zeros(horizon)
+            count = np.zeros(horizon)
+            for cycle in cycles:
+                speed, _ = forecast_drive(forecaster, cycle, horizon)
+                err = (speed - true_future(cycle, horizon)) ** 2
+                sq += np.nansum(err, axis=0)
+                count += np.isfinite(err).sum(axis=0)
+            rmse = np.sqrt(sq / count)
+            print(f"  {kind:<15} " + " ".join(f"{x:5.2f}" for x in rmse[1:]))
+    vehicle = Vehicle.default()
+    policy = make_policy("nmpc", vehicle, horizon=horizon)
+    print(f"NMPC, N = {horizon}: fuel against the DP at the run's own final SOC")
+    print(
+        f"{'cycle':<20} {'preview':<15} {'fuel_kg':>8} {'soc_final':>9} {'vs_dp_eq_%':>10} "
+        f"{'vs_perfect_%':>12} {'violations':>10} {'fallbacks':>9}"
+    )
+    for name in ("route-untrained-01", "route-untrained-02", "udds"):
+        cycle = resolve_cycle(name)
+        perfect_fuel = None
+        for kind, forecaster in _previews():
+            trajectory = simulate(cycle, policy, horizon=horizon, preview=forecaster or "perfect")
+            s = trajectory.summary()
+            ref = dp_reference(vehicle, cycle, trajectory.soc_initial, trajectory.soc_final)
+            vs_dp = ref.keys(trajectory.fuel_kg)["vs_dp_eq_pct"] if ref else float("nan")
+            if kind == "perfect":
+                perfect_fuel = (trajectory.fuel_kg, vs_dp)
+            assert perfect_fuel is not None
+            print(
+                f"{name:<20} {kind:<15} {s['fuel_kg']:>8.4f} {s['soc_final']:>9.4f} {vs_dp:>+10.2f} "
+                f"{vs_dp - perfect_fuel[1]:>+12.2f} {s['constraint_violations']:>10d} {s['fallbacks']:>9d}"
+            )
+
+
+if __name__ == "__main__":
+    main()
