@@ -189,6 +189,8 @@ def simulate(
         ("--lambda", lambda_file is not None, {"nmpc"}),
         ("--strategies-config", strategies_config is not None, {"rule", "ecms", "aecms"}),
         ("--ecms-factor", ecms_factor is not None, {"ecms", "aecms"}),
+        ("--preview", preview != "perfect", {"nmpc", "dnn"}),
+        ("--predictor", predictor is not None, {"nmpc", "dnn"}),
     ):
         if given and strategy not in takers:
             raise InputError(
@@ -300,12 +302,14 @@ def _register_optional_commands() -> None:
     from hevmpc.learn.cli import train_command
     from hevmpc.pil.cli import pil_command
     from hevmpc.preview.cli import predict_app
+    from hevmpc.sweep.cli import sweep_command
 
     app.command("dp")(dp_command)
     app.command("collect")(collect_command)
     app.command("train")(train_command)
     app.command("export")(export_command)
     app.command("pil")(pil_command)
+    app.command("sweep")(sweep_command)
     app.add_typer(route_app, name="route", help="Repeated-route drives with the SUMO traffic simulator.")
     app.add_typer(predict_app, name="predict", help="Forecasters of the preview (imperfect preview).")
 
