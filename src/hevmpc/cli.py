@@ -233,8 +233,11 @@ def simulate(
         if soc0 is not None:
             options["soc0"] = soc0
     from hevmpc.preview import make_forecaster
+    from hevmpc.preview.predictor import check_forecaster
 
     forecaster = make_forecaster(preview, predictor)
+    if forecaster is not None:
+        check_forecaster(forecaster, veh, drive)  # before a policy is built
     pol = make_policy(strategy, veh, **options)
     trajectory = run(drive, pol, soc0=soc0, horizon=horizon, preview=forecaster or preview)
     if dp_reference:

@@ -195,13 +195,41 @@ def test_cli_refuses_a_predictor_of_another_sample_time_with_exit_2(tmp_path, ca
     data["sample_time_s"] = 2.0
     (tmp_path / "pred").mkdir()
     (tmp_path / "pred" / PREDICTOR_FILE).write_text(json.dumps(data))
-    argv = ["simulate", "--cycle", "udds", "--strategy", "rule", "--out", str(tmp_path / "run")]
+    argv = ["simulate", "--cycle", "udds", "--strategy", "nmpc", "--out", str(tmp_path / "run")]
     with pytest.raises(SystemExit) as done:
         main([*argv, "--preview", "markov", "--predictor", str(tmp_path / "pred")])
     err = capsys.readouterr().err.strip().splitlines()
     assert done.value.code == 2
     assert len(err) == 1 and err[0].startswith("error: ") and "sample time of 2.0 s" in err[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_preview_only_for_strategies_that_read_one(tmp_path, capsys):
+    argv = ["simulate", "--cycle", "udds", "--strategy", "rule", "--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as done:
+        main([*argv, "--preview", "constant"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert done.value.code == 2 and len(err) == 1
+    assert "--preview does not apply to --strategy rule" in err[0]
+
+
+@pytest.mark.parametrize("kind", ["markov", "decay"])
+def test_predict_fit_writes_a_predictor_simulate_reads(tmp_path, capsys, kind):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    for i, peak in enumerate((10.0, 14.0)):
+        urban_cycle(150, peak, name=f"d{i}").to_csv(drives / f"d{i}.csv")
+    out = tmp_path / "pred"
+    with pytest.raises(SystemExit) as done:
+        main(["predict", "fit", "--kind", kind, "--drives", str(drives), "--out", str(out)])
+    assert done.value.code == 0, capsys.readouterr().err
+    forecaster = make_forecaster(kind, out)
+    assert forecaster is not None and forecaster.kind == kind and forecaster.sample_time_s == 1.0
+    if isinstance(forecaster, DecayForecaster):
+        assert 0.25 <= forecaster.time_constant_s <= 60.0
+    with pytest.raises(SystemExit) as done:
+        main(["predict", "fit", "--kind", "nn", "--drives", str(drives), "--out", str(tmp_path / "x")])
+    assert done.value.code == 2
 
 
 def test_nmpc_on_a_constant_preview_keeps_the_constraints(vehicle):
