@@ -29,8 +29,17 @@ e = SOC_ref - SOC. What this script does, in order:
 
 The chosen values are written into ``src/hevmpc/policies/default_strategies.toml`` by hand.
 
+``--vehicle full`` does the same for full-hybrid operation (``[aecms.full]``, ``[rule.full]``,
+``[ecms.full]``), on the same six trained drives only: the reference is the full DP
+(``hevmpc.dp.full``, the fair reference's settings: 401 x 101, final SOC by a x10 penalty)
+solved for targets 0.56 .. 0.64 and interpolated on the DP's own final SOC; the clamp range is the
+shipped ``[aecms.full]`` one (not searched); the rule's parameters are searched on a coarse grid
+with the same objective and NEC constraint (``--rule``); ECMS's s0 is bisected to end UDDS (its
+reference cycle, as in the paper's operation) at the SOC it started from (``--ecms``).
+
     .venv/bin/python tools/tune_aecms.py              # tune (about 5 minutes on one core)
     .venv/bin/python tools/tune_aecms.py --evaluate   # evaluate the shipped values
+    .venv/bin/python tools/tune_aecms.py --vehicle full [--rule | --ecms]
 """
 
 from __future__ import annotations
@@ -49,15 +58,19 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.registry import resolve_cycle
 from hevmpc.cycles.route import list_builtin_drives
 from hevmpc.cycles.standard import STANDARD_CYCLE_NAMES
+from hevmpc.dp.full import solve_full_dp
+from hevmpc.dp.reference import reference_settings
 from hevmpc.dp.settings import DpSettings, default_dp_settings, with_overrides
 from hevmpc.dp.solver import solve_dp
 from hevmpc.policies import make_policy
 from hevmpc.policies.aecms import AecmsPolicy
-from hevmpc.policies.base import Decision, Observation
+from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.ecms import EcmsPolicy
-from hevmpc.policies.settings import AecmsSettings, default_settings
+from hevmpc.policies.rule import RulePolicy
+from hevmpc.policies.settings import AecmsSettings, RuleFullSettings, default_settings
 from hevmpc.sim.simulator import simulate
 from hevmpc.sim.trajectory import Trajectory
+from hevmpc.vehicle.registry import resolve_vehicle
 from hevmpc.vehicle.vehicle import Vehicle
 
 SOC_START = 0.6
@@ -355,10 +368,157 @@ def evaluate(vehicle: Vehicle) -> None:
             )
 
 
+# -- full-hybrid operation ------------------------------------------------------------------------
+
+FULL_DP_TARGETS = (0.56, 0.58, 0.60, 0.62, 0.64)
+FULL_COARSE_S0 = (4.0, 4.5, 5.0, 5.5, 6.0)
+FULL_COARSE_KP = (5.0, 10.0, 20.0)
+FULL_COARSE_KI = (0.0, 0.003, 0.01)
+FULL_RULE_GRID = {
+    "electric_launch_speed_kph": (15.0, 25.0, 35.0),
+    "engine_on_speed_kph": (50.0, 70.0),
+    "engine_off_torque_fraction": (0.2, 0.35, 0.5),
+    "min_torque_fraction": (0.3, 0.5),
+    "charge_torque_nm": (20.0, 40.0, 60.0),
+}
+"""The rule's coarse grid; soc_low and soc_high stay as shipped (0.5, 0.7)."""
+
+
+class FullDpFuelTable(DpFuelTable):
+    """Full-operation DP fuel (kg) of each drive from SOC 0.6 against the DP's own final SOC."""
+
+    def __init__(self, vehicle: Vehicle, drives: dict[str, Cycle]) -> None:
+        settings = reference_settings(None, vehicle)
+        self.points: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for name, cycle in drives.items():
+            runs = [
+                solve_full_dp(vehicle, cycle, soc0=SOC_START, soc_target=t, settings=settings)
+                for t in FULL_DP_TARGETS
+            ]
+            soc = np.array([r.soc_final for r in runs])
+            order = np.argsort(soc)
+            self.points[name] = (soc[order], np.array([r.fuel_kg for r in runs])[order])
+
+    def __call__(self, name: str, soc_final: float) -> float:
+        soc, fuel = self.points[name]
+        slope = (fuel[-1] - fuel[0]) / (soc[-1] - soc[0])
+        if soc_final < soc[0] - 0.03 or soc_final > soc[-1] + 0.03:
+            return math.nan
+        if soc[0] <= soc_final <= soc[-1]:
+            return float(np.interp(soc_final, soc, fuel))
+        end = 0 if soc_final < soc[0] else -1  # a little beyond the table: its end slope
+        return float(fuel[end] + slope * (soc_final - soc[end]))
+
+
+def drive_score(
+    vehicle: Vehicle, drives: dict[str, Cycle], dp: DpFuelTable, policy: Policy
+) -> tuple[float, float, list[float]]:
+    """(fuel kg, excess over the equal-final-SOC DP kg, NEC % per drive) of a policy on drives."""
+    fuel = excess = 0.0
+    necs = []
+    for name, cycle in drives.items():
+        t = simulate(cycle, policy, soc0=SOC_START)
+        fuel += t.fuel_kg
+        excess += t.fuel_kg - dp(name, t.soc_final)
+        necs.append(nec_pct(vehicle, t))
+    return fuel, excess, necs
+
+
+class FullTuner(Tuner):
+    """The A-ECMS search of ``Tuner`` on ``[aecms.full]``."""
+
+    def settings(self, c: Candidate) -> AecmsSettings:
+        update = {"equivalence_factor": c.s0, "soc_feedback_gain": c.kp, "soc_integral_gain_per_s": c.ki}
+        return self.base.model_copy(update={"full": self.base.full.model_copy(update=update)})
+
+
+def tune_full(vehicle: Vehicle, what: str) -> None:
+    t0 = time.perf_counter()
+    if what == "ecms":
+        tune_ecms_full(vehicle)
+        return
+    names = trained_drive_names()
+    drives = {name: resolve_cycle(name) for name in names}
+    print(f"full operation: tuning {what} on {', '.join(names)}")
+    dp = FullDpFuelTable(vehicle, drives)
+    print(
+        f"full DP table: {len(FULL_DP_TARGETS)} targets x {len(drives)} drives "
+        f"({time.perf_counter() - t0:.0f} s)"
+    )
+    if what == "rule":
+        tune_rule_full(vehicle, drives, dp)
+        print(f"({time.perf_counter() - t0:.0f} s)")
+        return
+    tuner = FullTuner(vehicle, drives, default_settings().aecms, dp)
+    coarse = tuner.grid(
+        Candidate(s0, kp, ki)
+        for s0, kp, ki in itertools.product(FULL_COARSE_S0, FULL_COARSE_KP, FULL_COARSE_KI)
+    )
+    if coarse is None:
+        sys.exit("no coarse-grid point meets the constraints")
+    print(f"coarse grid: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
+    report(coarse, names)
+    best = tuner.compass(coarse)
+    print(f"after the compass search: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
+    report(best, names)
+
+
+def tune_rule_full(vehicle: Vehicle, drives: dict[str, Cycle], dp: DpFuelTable) -> None:
+    base = default_settings().rule
+    keys = list(FULL_RULE_GRID)
+    best: tuple[float, RuleFullSettings, float, list[float]] | None = None
+    tried = 0
+    for values in itertools.product(*FULL_RULE_GRID.values()):
+        update = dict(zip(keys, values, strict=True))
+        if update["electric_launch_speed_kph"] > update["engine_on_speed_kph"]:
+            continue
+        full = base.full.model_copy(update=update)
+        policy = RulePolicy(vehicle, base.model_copy(update={"full": full}))
+        fuel, excess, necs = drive_score(vehicle, drives, dp, policy)
+        tried += 1
+        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= NEC_TUNING_LIMIT_PCT
+        if feasible and (best is None or excess < best[0]):
+            best = (excess, full, fuel, necs)
+    if best is None:
+        sys.exit(f"no rule grid point of {tried} meets the NEC constraint")
+    excess, full, fuel, necs = best
+    print(f"rule grid: {tried} points; best: {full.model_dump()}")
+    print(
+        f"  total fuel {fuel * 1e3:.2f} g, excess over the equal-final-SOC DP {excess * 1e3:.2f} g "
+        f"({100.0 * excess / (fuel - excess):.2f} %), NEC [{min(necs):+.3f}, {max(necs):+.3f}] %"
+    )
+
+
+def tune_ecms_full(vehicle: Vehicle) -> None:
+    base = default_settings().ecms
+    cycle = resolve_cycle(base.full.reference_cycle)
+    soc_ref = vehicle.params.battery.soc_reference
+
+    def final_soc_error(s0: float) -> float:
+        full = base.full.model_copy(update={"equivalence_factor": s0})
+        policy = EcmsPolicy(vehicle, base.model_copy(update={"full": full}))
+        return simulate(cycle, policy, soc0=soc_ref).soc_final - soc_ref
+
+    lo, hi = 2.0, 10.0
+    while hi - lo > 1e-3:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if final_soc_error(mid) < 0 else (lo, mid)
+    print(f"[ecms.full] s0 = {0.5 * (lo + hi):.4f} ends {cycle.name} at SOC_ref from SOC_ref")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped [aecms] values")
+    parser.add_argument("--vehicle", choices=("paper", "full"), default="paper", help="operation to tune")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--rule", action="store_true", help="full: tune [rule.full] instead")
+    group.add_argument("--ecms", action="store_true", help="full: tune [ecms.full]'s s0 instead")
     args = parser.parse_args(argv)
+    if args.vehicle == "full":
+        if args.evaluate:
+            sys.exit("--evaluate is the paper operation's; full operation: docs/strategies.md")
+        tune_full(resolve_vehicle("full"), "rule" if args.rule else "ecms" if args.ecms else "aecms")
+        return
     vehicle = Vehicle.default()
     if args.evaluate:
         evaluate(vehicle)

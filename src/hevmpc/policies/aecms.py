@@ -13,13 +13,17 @@ dearer (larger s) and the strategy spends less of it; the integral removes the s
 that the proportional term alone leaves over a long drive. The law is causal: it reads only this
 step's SOC and demand, never the preview. s0, kp and ki were tuned once on the trained route
 drives (``tools/tune_aecms.py``), never on the drive being evaluated.
+
+In full-hybrid operation the minimisation is ECMS's full one (engine off or on, u > 1, the start
+cost, the minimum on-time; ``hevmpc.policies.ecms``) and the law's numbers are ``[aecms.full]``,
+tuned for it on the same trained drives (``tools/tune_aecms.py --vehicle full``).
 """
 
 from __future__ import annotations
 
 from hevmpc.policies.base import Decision, Observation
 from hevmpc.policies.ecms import EcmsPolicy
-from hevmpc.policies.settings import AecmsSettings, EcmsSettings, default_settings
+from hevmpc.policies.settings import AecmsSettings, EcmsFullSettings, EcmsSettings, default_settings
 from hevmpc.vehicle.vehicle import Vehicle
 
 
@@ -37,8 +41,15 @@ class AecmsPolicy(EcmsPolicy):
             reference_cycle=", ".join(a.tuning_drives),
             split_grid_points=a.split_grid_points,
             model=a.model,
+            full=EcmsFullSettings(
+                equivalence_factor=a.full.equivalence_factor,
+                soc_feedback_gain=a.full.soc_feedback_gain,
+                reference_cycle=", ".join(a.full.tuning_drives),
+                engine_torque_points=a.full.engine_torque_points,
+            ),
         )
         super().__init__(vehicle, ecms)
+        self._law = a.full if self.full else a
         self._integral_soc_s = 0.0
 
     def reset(self) -> None:
@@ -51,7 +62,7 @@ class AecmsPolicy(EcmsPolicy):
         return self._integral_soc_s
 
     def _unclamped_factor(self, soc: float) -> float:
-        a = self.aecms_settings
+        a = self._law
         return (
             a.equivalence_factor
             + a.soc_feedback_gain * (self._soc_ref - soc)
@@ -60,13 +71,13 @@ class AecmsPolicy(EcmsPolicy):
 
     def equivalence_factor(self, soc: float) -> float:
         """s(k) of the PI law at this SOC and the integral so far, clamped to [s_min, s_max]."""
-        a = self.aecms_settings
+        a = self._law
         return min(max(self._unclamped_factor(soc), a.equivalence_factor_min), a.equivalence_factor_max)
 
     def decide(self, obs: Observation) -> Decision:
         """The ECMS split with this step's s; then the SOC error is integrated, unless that winds up s."""
         decision = super().decide(obs)
-        a = self.aecms_settings
+        a = self._law
         error = self._soc_ref - obs.soc
         s = self._unclamped_factor(obs.soc)
         winding_up = (s >= a.equivalence_factor_max and error > 0) or (

@@ -64,6 +64,10 @@ class Observation:
     moving: bool
     preview: Preview
     """Perfect preview of steps k .. k+N-1 (element 0 is this step)."""
+    engine_on_time_s: float = 0.0
+    """How long the engine has run without a stop before this step, s (0: it is off); what the
+    plant's minimum on-time reads (``Plant.may_stop``). In ``paper`` operation the engine counts
+    as on whenever the car moves."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,19 +13,83 @@ default: what a production ECMS calibrates on) or the control-oriented polynomia
 s = s0 + kp (SOC_ref - SOC); s0 is tuned once to be charge-sustaining on a reference cycle
 (``hevmpc.sim.tuning.tune_equivalence_factor``), never on the cycle being evaluated. In the NMPC's
 terms this is N = 1 with lambda = -s C Vc / LHV.
+
+In full-hybrid operation (``operation.mode = "full"``, ``[ecms.full]``) the candidates are the
+engine off (the motor alone, if its torque and the battery allow) and the engine on with its
+torque on a grid from max(0, Td - Tm_max) to min(Te_max, Td + T_gen) (u = Te/Td; u > 1 charges,
+load-point shifting), all within the plant's battery power bounds (``Plant.power_bounds_w``, the
+accessory load included). The same cost picks one; a start's fuel (``engine_start_fuel_g``) is
+added to every engine-on candidate while the engine is off, which is also what keeps a running
+engine from stopping and restarting at every small change. The minimum on-time is the plant's
+own rule: while ``Plant.may_stop`` forbids a stop (``Observation.engine_on_time_s``), engine off
+is no candidate, and in braking the engine is asked to stay on (declutched, idling); otherwise
+it is off in braking and at standstill. The full operation minimises on the component maps.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.settings import EcmsSettings, default_settings
 from hevmpc.vehicle import equations as eq
+from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.vehicle import Vehicle
 
 _ENGINE_ONLY = Decision(1.0)
+_ENGINE_OFF = Decision(0.0, engine_on=False)
+_ENGINE_KEPT_ON = Decision(0.0, engine_on=True)
 G_PER_KG = 1000.0
+
+
+class FullCandidates:
+    """The admissible requests of one step in full-hybrid operation, by the plant's rules
+    (``Plant._step_full``): engine off (the motor alone) and engine on at a grid of engine
+    torques, each with its fuel and the battery's next SOC."""
+
+    def __init__(self, vehicle: Vehicle, engine_torque_points: int) -> None:
+        self.vehicle = vehicle
+        self.plant = Plant(vehicle)
+        op = vehicle.params.operation
+        self.accessory_w = float(op.accessory_load_w)
+        self.start_fuel_g = float(op.engine_start_fuel_g)
+        self._unit = np.linspace(0.0, 1.0, engine_torque_points)
+        self._dt = float(vehicle.sample_time_s)
+
+    def may_stop(self, obs: Observation) -> bool:
+        """Whether the engine may be off in this step (the plant's minimum on-time)."""
+        return self.plant.may_stop(obs.engine_on_time_s)
+
+    def braking(self, obs: Observation) -> Decision:
+        """Braking or standstill: engine off, or kept on (idling) while it may not stop."""
+        return _ENGINE_OFF if not obs.moving or self.may_stop(obs) else _ENGINE_KEPT_ON
+
+    def soc_next(self, soc: float, power_w: np.ndarray) -> np.ndarray:
+        b = self.vehicle.battery
+        s = np.full_like(power_w, soc)
+        return eq.soc_next(s, float(b.voc(soc)), b.resistance(s, power_w), power_w, b.capacity_as, self._dt)
+
+    def engine_off(self, obs: Observation) -> tuple[bool, float]:
+        """(admissible, battery power W) of the motor driving alone."""
+        td = obs.demand_torque_nm
+        power = float(self.vehicle.motor.power(td, obs.motor_speed_radps)) + self.accessory_w
+        p_lo, p_hi = self.plant.power_bounds_w(obs.soc)
+        ok = td <= obs.motor_max_torque_nm and p_lo <= power <= p_hi and self.may_stop(obs)
+        return ok, power
+
+    def engine_on(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(engine torque Nm, fuel rate g/s, battery power W, admissible) of the engine-on grid."""
+        td = obs.demand_torque_nm
+        t_gen = float(obs.preview.motor_max_generator_torque_nm[0])
+        te_lo = max(0.0, td - obs.motor_max_torque_nm)
+        te_hi = max(min(obs.engine_max_torque_nm, td + t_gen), te_lo)
+        te = te_lo + (te_hi - te_lo) * self._unit
+        v = self.vehicle
+        fuel_gps = v.engine.fuel_rate(te, np.full_like(te, obs.engine_speed_radps))
+        power = v.motor.power(td - te, np.full_like(te, obs.motor_speed_radps)) + self.accessory_w
+        p_lo, p_hi = self.plant.power_bounds_w(obs.soc)
+        return te, fuel_gps, power, (power >= p_lo) & (power <= p_hi)
 
 
 class EcmsPolicy(Policy):
@@ -46,11 +110,27 @@ class EcmsPolicy(Policy):
         self._capacity_as = battery.capacity_as
         self._power_limit_w = battery.power_limit_w
         self._soc_lower = battery.soc_lower
+        self.full = vehicle.params.operation.mode == "full"
+        self._full: FullCandidates | None = None
+        if self.full:
+            if self.settings.model != "maps":
+                raise InputError(
+                    f"{self.name}: full-hybrid operation minimises on the component maps only "
+                    f"(model = 'maps', not {self.settings.model!r})"
+                )
+            self._full = FullCandidates(vehicle, self.settings.full.engine_torque_points)
 
     def equivalence_factor(self, soc: float) -> float:
+        """s at this SOC: s0 + kp (SOC_ref - SOC), ``[ecms.full]``'s in full operation."""
+        if self.full:
+            f = self.settings.full
+            return f.equivalence_factor + f.soc_feedback_gain * (self._soc_ref - soc)
         return self.settings.equivalence_factor + self.settings.soc_feedback_gain * (self._soc_ref - soc)
 
     def decide(self, obs: Observation) -> Decision:
+        """The split (and in full operation the engine state) of least equivalent fuel."""
+        if self._full is not None:
+            return self._decide_full(obs, self._full)
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
             return _ENGINE_ONLY
@@ -84,5 +164,27 @@ class EcmsPolicy(Policy):
         cost = np.where(feasible, cost, np.inf)
         return Decision(float(u[int(np.argmin(cost))]))
 
+    def _decide_full(self, obs: Observation, c: FullCandidates) -> Decision:
+        td = obs.demand_torque_nm
+        if not obs.moving or td <= 0:
+            return c.braking(obs)
+        s = self.equivalence_factor(obs.soc)
+        voc = float(self.vehicle.battery.voc(obs.soc))
+        price = s * self._capacity_as * voc / self._lhv_jpg  # g per unit SOC
+        off_ok, off_power = c.engine_off(obs)
+        te, fuel_gps, power, ok = c.engine_on(obs)
+        if not ok.any():
+            return Decision(1.0, fallback=True, engine_on=True)
+        start_g = c.start_fuel_g if obs.engine_on_time_s <= 0.0 else 0.0
+        cost = fuel_gps * self._dt + start_g - price * (c.soc_next(obs.soc, power) - obs.soc)
+        cost = np.where(ok, cost, np.inf)
+        i = int(np.argmin(cost))
+        if off_ok:
+            off_cost = -price * (float(c.soc_next(obs.soc, np.array([off_power]))[0]) - obs.soc)
+            if off_cost <= cost[i]:
+                return _ENGINE_OFF
+        return Decision(float(te[i] / td), engine_on=True)
+
     def describe(self) -> dict[str, object]:
+        """The strategy's name and its settings (the paper operation's and the ``full`` table)."""
         return {"name": self.name, **self.settings.model_dump()}

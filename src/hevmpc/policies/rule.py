@@ -16,17 +16,38 @@ The split always respects the engine's and the motor's torque limits.
 
 Braking and standstill need no decision (the plant regenerates); the rule returns u = 1 there.
 Thresholds live in ``default_strategies.toml``.
+
+In full-hybrid operation (``operation.mode = "full"``, ``[rule.full]``) the rule is a parallel
+assist of ADVISOR's kind (its ``PTC_PAR``), for positive demand while moving:
+
+1. Engine off (the motor alone) while SOC is above ``soc_low``, if the motor and the battery can,
+   below ``electric_launch_speed_kph`` (electric launch) or, below ``engine_on_speed_kph``, when the
+   demand is below ``engine_off_torque_fraction`` of the engine's full-load torque.
+2. Otherwise engine on at Te = max(Td, f Te_max) + Tc, f = ``min_torque_fraction`` and
+   Tc = ``charge_torque_nm`` x (soc_high - SOC) / (soc_high - soc_low) clamped to [0, 1] (both
+   vanish at and above ``soc_high``): the charge torque grows as SOC falls; the motor supplies the
+   demand above the engine's full load. Te is kept within the plant's admissible range (the
+   motor's generating limit and the battery's power bounds, ``FullCandidates``): the nearest
+   admissible torque.
+3. While ``Plant.may_stop`` forbids a stop (the minimum on-time), the engine stays on, in braking
+   too (declutched, idling); otherwise it is off in braking and at standstill.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.ecms import FullCandidates
 from hevmpc.policies.settings import RuleSettings, default_settings
 from hevmpc.vehicle.plant import interp1
 from hevmpc.vehicle.vehicle import KPH_TO_MPS, Vehicle
 
 _ENGINE_ONLY = Decision(1.0)
+_ENGINE_OFF = Decision(0.0, engine_on=False)
+FULL_ENGINE_TORQUE_POINTS = 101
+"""Engine torques on which the full rule finds the admissible one nearest its target."""
 
 
 def _check_soc_window(settings: RuleSettings, vehicle: Vehicle) -> None:
@@ -61,6 +82,13 @@ class RulePolicy(Policy):
         self._best_torque = engine.best_efficiency_torque(engine.speed_radps).tolist()
         self._soc_ref = vehicle.params.battery.soc_reference
         self._ev_speed_mps = self.settings.ev_speed_max_kph * KPH_TO_MPS
+        self.full = vehicle.params.operation.mode == "full"
+        self._full: FullCandidates | None = None
+        if self.full:
+            f = self.settings.full
+            self._full = FullCandidates(vehicle, FULL_ENGINE_TORQUE_POINTS)
+            self._launch_mps = f.electric_launch_speed_kph * KPH_TO_MPS
+            self._engine_on_mps = f.engine_on_speed_kph * KPH_TO_MPS
 
     # -- calibration, as the split uses it (the C port prints these very doubles) ----------------
 
@@ -88,10 +116,37 @@ class RulePolicy(Policy):
 
     def decide(self, obs: Observation) -> Decision:
         """The rule's split within the machines' torque limits; engine only when braking or at standstill."""
+        if self._full is not None:
+            return self._decide_full(obs, self._full)
         td = obs.demand_torque_nm
         if not obs.moving or td <= 0:
             return _ENGINE_ONLY
         return Decision(self._within_limits(self._split(obs), obs))
+
+    def _decide_full(self, obs: Observation, c: FullCandidates) -> Decision:
+        td = obs.demand_torque_nm
+        if not obs.moving or td <= 0:
+            return c.braking(obs)
+        f = self.settings.full
+        if obs.soc > f.soc_low and obs.speed_mps < self._engine_on_mps:
+            electric = obs.speed_mps < self._launch_mps or (
+                td < f.engine_off_torque_fraction * obs.engine_max_torque_nm
+            )
+            if electric and c.engine_off(obs)[0]:
+                return _ENGINE_OFF
+        share = min(max((f.soc_high - obs.soc) / (f.soc_high - f.soc_low), 0.0), 1.0)
+        target = td
+        if share > 0.0:
+            target = max(td, f.min_torque_fraction * obs.engine_max_torque_nm) + f.charge_torque_nm * share
+        te, _, _, ok = c.engine_on(obs)
+        if not ok.any():
+            return Decision(1.0, fallback=True, engine_on=True)
+        lo, hi = float(te[0]), float(te[-1])
+        target = min(max(target, lo), hi)
+        if ok.all():  # the common case: the whole range is admissible
+            return Decision(target / td, engine_on=True)
+        admissible = te[ok]
+        return Decision(float(admissible[int(np.argmin(np.abs(admissible - target)))]) / td, engine_on=True)
 
     def _split(self, obs: Observation) -> float:
         s = self.settings

@@ -28,6 +28,44 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+EngineTorquePoints = Annotated[int, Field(ge=2)]
+"""At least both ends of the engine-on torque range."""
+Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+NonNegative = Annotated[float, Field(ge=0.0)]
+
+
+class RuleFullSettings(_Frozen):
+    """``[rule.full]``: the parallel-assist rule of full-hybrid operation (ADVISOR's ``PTC_PAR``
+    kind): electric launch, engine off at low torque, engine on at speed, charge torque growing
+    as SOC falls."""
+
+    electric_launch_speed_kph: NonNegative
+    """Engine off below this speed (the motor launches alone) while SOC is above ``soc_low``."""
+    engine_on_speed_kph: NonNegative
+    """Engine on at and above this speed whatever the demand."""
+    engine_off_torque_fraction: Fraction
+    """Between the two speeds, engine off below this fraction of the engine's full-load torque at
+    the shaft speed (while SOC is above ``soc_low``)."""
+    min_torque_fraction: Fraction
+    """Engine on: it gives at least this fraction of its full-load torque below ``soc_high`` (the
+    motor charges with the surplus)."""
+    charge_torque_nm: NonNegative
+    """Engine on: the extra engine torque that charges the battery, full at ``soc_low``, falling
+    linearly to zero at ``soc_high``."""
+    soc_low: float
+    """At or below this SOC the engine runs in traction (no electric drive) and charges fully."""
+    soc_high: float
+    """At or above this SOC no charge torque and no minimum torque: the engine gives the demand."""
+
+    @model_validator(mode="after")
+    def _check(self) -> RuleFullSettings:
+        if not self.soc_low < self.soc_high:
+            raise ValueError("soc_low must be below soc_high")
+        if self.electric_launch_speed_kph > self.engine_on_speed_kph:
+            raise ValueError("electric_launch_speed_kph must not exceed engine_on_speed_kph")
+        return self
+
+
 class RuleSettings(_Frozen):
     """``[rule]``: the thresholds of electric drive and the engine's assist target."""
 
@@ -41,6 +79,22 @@ class RuleSettings(_Frozen):
     """No motor assist at or below this SOC."""
     soc_gain: float
     """Relative rise of the engine's target torque per unit SOC below SOC_ref."""
+    full: RuleFullSettings
+    """The rule of full-hybrid operation (``operation.mode = "full"``); the keys above are the
+    paper operation's."""
+
+
+class EcmsFullSettings(_Frozen):
+    """``[ecms.full]``: ECMS in full-hybrid operation (engine off or on, u > 1, start cost)."""
+
+    equivalence_factor: EquivalenceFactor
+    """s0 of full operation."""
+    soc_feedback_gain: float
+    """kp in s = s0 + kp (SOC_ref - SOC)."""
+    reference_cycle: str
+    """Cycle on which s0 was tuned to be charge-sustaining."""
+    engine_torque_points: EngineTorquePoints
+    """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
 
 
 class EcmsSettings(_Frozen):
@@ -55,11 +109,15 @@ class EcmsSettings(_Frozen):
     split_grid_points: SplitGridPoints
     """Number of candidate splits on [0, 1]."""
     model: Literal["maps", "polynomial"]
-    """Which model the strategy minimises on: the component maps or the control-oriented fit."""
+    """Which model the strategy minimises on: the component maps or the control-oriented fit
+    (paper operation; full operation minimises on the maps)."""
+    full: EcmsFullSettings
+    """ECMS in full-hybrid operation (``operation.mode = "full"``); the keys above are the paper
+    operation's."""
 
 
-class AecmsSettings(_Frozen):
-    """Adaptive ECMS: the ECMS minimisation with a clamped PI law on the SOC error."""
+class _PiLaw(_Frozen):
+    """The A-ECMS law's numbers: s = clamp(s0 + kp e + ki I, s_min, s_max)."""
 
     equivalence_factor: EquivalenceFactor
     """s0: the factor at SOC_ref with an empty integrator."""
@@ -73,13 +131,9 @@ class AecmsSettings(_Frozen):
     """Upper clamp on s; the integrator holds while s sits here and e would push it higher."""
     tuning_drives: tuple[str, ...]
     """Drives s0, kp and ki were tuned on (tools/tune_aecms.py), never the ones evaluated."""
-    split_grid_points: SplitGridPoints
-    """Number of candidate splits on [0, 1] in the per-step minimisation."""
-    model: Literal["maps", "polynomial"]
-    """Which model the strategy minimises on: the component maps or the control-oriented fit."""
 
     @model_validator(mode="after")
-    def _check(self) -> AecmsSettings:
+    def _check(self) -> _PiLaw:
         if not self.equivalence_factor_min < self.equivalence_factor_max:
             raise ValueError("equivalence_factor_min must be below equivalence_factor_max")
         if not self.equivalence_factor_min <= self.equivalence_factor <= self.equivalence_factor_max:
@@ -91,6 +145,26 @@ class AecmsSettings(_Frozen):
         if self.soc_integral_gain_per_s < 0 or self.soc_feedback_gain < 0:
             raise ValueError("soc_feedback_gain and soc_integral_gain_per_s must not be negative")
         return self
+
+
+class AecmsFullSettings(_PiLaw):
+    """``[aecms.full]``: the A-ECMS law of full-hybrid operation, tuned for it."""
+
+    engine_torque_points: EngineTorquePoints
+    """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
+
+
+class AecmsSettings(_PiLaw):
+    """Adaptive ECMS: the ECMS minimisation with a clamped PI law on the SOC error."""
+
+    split_grid_points: SplitGridPoints
+    """Number of candidate splits on [0, 1] in the per-step minimisation."""
+    model: Literal["maps", "polynomial"]
+    """Which model the strategy minimises on: the component maps or the control-oriented fit
+    (paper operation; full operation minimises on the maps)."""
+    full: AecmsFullSettings
+    """The law of full-hybrid operation (``operation.mode = "full"``); the keys above are the
+    paper operation's."""
 
 
 class StrategySettings(_Frozen):

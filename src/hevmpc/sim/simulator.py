@@ -106,6 +106,7 @@ def simulate(
             tm_max[k],
             drive.moving[k],
             Preview(windows, k),
+            engine_on_time_s,
         )
         t0 = perf_counter_ns()
         decision = policy.decide(obs)
