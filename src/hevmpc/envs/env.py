@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import resources
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,9 @@ TERMINAL_PRICE_FACTOR = 1.0
 """Default terminal price of a net drain, as a multiple of the step price: a net drain then costs
 twice the default equivalence factor (584 g per unit SOC), above every drive's DP costate in
 ``dp/default_lambda.json`` (284-321 g), so no drive's optimum profits from ending emptier."""
-_OBS_HEAD = 4  # SOC, speed, acceleration, demand torque
+_RESULT_NAMES = tuple(f.name for f in fields(StepResult))
+_RESULT_FIELDS = attrgetter(*_RESULT_NAMES)
+"""A step's results as one tuple (bools as 0/1): the trace is built as one array."""
 
 
 def default_soc_price_g() -> float:
@@ -273,13 +276,13 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         cycle, demand = self._drive.cycle, self._drive.demand
         rows = self._rows
         n = len(rows)
-        results = [r[2] for r in rows]
+        values = np.array([_RESULT_FIELDS(r[2]) for r in rows], dtype=float).reshape(n, len(_RESULT_NAMES))
 
         def field(name: str) -> np.ndarray:
-            return np.fromiter((getattr(r, name) for r in results), dtype=float, count=n)
+            return values[:, _RESULT_NAMES.index(name)].copy()
 
         def flag(name: str) -> np.ndarray:
-            return np.fromiter((getattr(r, name) for r in results), dtype=bool, count=n)
+            return values[:, _RESULT_NAMES.index(name)] != 0.0
 
         columns: dict[str, np.ndarray] = {
             "time_s": cycle.time_s[:n],
