@@ -12,7 +12,7 @@ from hevmpc.errors import InputError
 
 def sweep_command(
     config: Annotated[
-        Path, typer.Option("--config", help="Sweep file (TOML: [sweep], [grid], [scale.NAME]).")
+        Path, typer.Option("--config", help="Sweep file (TOML: tables sweep, grid, scale.NAME, variant).")
     ],
     out: Annotated[
         Path, typer.Option("--out", help="Results folder (results.parquet, parts, figures, report.md).")
@@ -21,7 +21,8 @@ def sweep_command(
     scheduler: Annotated[
         str | None,
         typer.Option(
-            "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 (needs hevmpc[cluster])."
+            "--scheduler",
+            help="Dask scheduler address, e.g. tcp://host:8786 (needs the extra cluster: hevmpc with Dask).",
         ),
     ] = None,
     force: Annotated[
