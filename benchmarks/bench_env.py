@@ -68,15 +68,16 @@ def main() -> None:
     parser.add_argument("--vehicle", default="paper", help="paper or full")
     args = parser.parse_args()
 
-    def prepared(env: gym.Env) -> gym.Env:
+    def prepare_drives(env: gym.Env) -> None:
         base = env.unwrapped
         assert isinstance(base, HevEnergyEnv)
         for i in range(len(base.cycles)):
             base.drive(i)
-        return env
 
-    raw = prepared(HevEnergyEnv(vehicle=args.vehicle))
-    made = prepared(gym.make(ENV_ID, vehicle=args.vehicle))
+    raw = HevEnergyEnv(vehicle=args.vehicle)
+    made = gym.make(ENV_ID, vehicle=args.vehicle)
+    prepare_drives(raw)
+    prepare_drives(made)
     rows = {
         "Plant.step alone": lambda s: plant_rate(raw, args.steps, s),
         "HevEnergyEnv": lambda s: env_rate(raw, args.steps, s),
@@ -91,9 +92,10 @@ def main() -> None:
         print(f"{name:<28} {statistics.median(rate(s) for s in range(args.repeats)):>10.0f}")
     for mode in ("sync", "async"):
         envs = gym.make_vec(ENV_ID, num_envs=args.num_envs, vectorization_mode=mode, vehicle=args.vehicle)
-        vec_rate(envs, 20 * args.num_envs * 1000, 0)  # warm-up: every environment prepares its drives
-        rate = statistics.median(vec_rate(envs, args.steps, s) for s in range(args.repeats))
-        print(f"{f'make_vec {mode} x{args.num_envs}':<28} {rate:>10.0f}")
+        for i in range(len(raw.cycles)):  # every environment prepares its drives beforehand
+            envs.call("drive", i)
+        vec = statistics.median(vec_rate(envs, args.steps, s) for s in range(args.repeats))
+        print(f"{f'make_vec {mode} x{args.num_envs}':<28} {vec:>10.0f}")
         envs.close()
 
 

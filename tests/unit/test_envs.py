@@ -120,3 +120,13 @@ def test_evaluate_matches_simulate_of_the_same_actions(tmp_path, monkeypatch):
     assert score.nec_pct == pytest.approx(run.summary()["nec_pct"], rel=1e-12)
     assert score.vs_dp_eq_pct is not None and score.vs_dp_eq_pct > -0.025  # DP grid tolerance
     assert score.rule_vs_dp_eq_pct is not None and score.dp_saving_captured_pct is not None
+    (model_score,) = evaluate(ConstantModel(), [cycle])  # an SB3-like model: .predict
+    assert model_score.fuel_kg == score.fuel_kg and model_score.summary == score.summary
+
+
+class ConstantModel:
+    """What ``evaluate`` reads of a Stable-Baselines3 model."""
+
+    def predict(self, obs, deterministic: bool = False):
+        assert deterministic
+        return np.array([0.4]), None
