@@ -99,6 +99,16 @@ def test_make_vec_sync_and_async():
         envs.close()
 
 
+def test_forecast_preview_replaces_the_true_future_only():
+    perfect, _ = HevEnergyEnv(cycles=CYCLES, horizon=4).reset(seed=0, options={"cycle": 0})
+    env = HevEnergyEnv(cycles=CYCLES, horizon=4, preview="constant")
+    forecast, _ = env.reset(seed=0, options={"cycle": 0})
+    table = HevEnergyEnv(cycles=CYCLES, horizon=4).drive(0).table
+    assert np.array_equal(env.drive(0).table[:, :4], table[:, :4])  # this step's values are exact
+    assert not np.array_equal(env.drive(0).table, table)
+    assert forecast.shape == perfect.shape
+
+
 class ConstantSplit(Policy):
     name = "constant"
 

@@ -9,9 +9,10 @@ and the episodes.
 Spaces (float32):
 
 - observation: SOC, speed (m/s), acceleration (m/s^2), demand torque (Nm) of this step, then the
-  perfect preview of steps k+1 .. k+N-1 (speed, then demand torque; past the cycle's end padded
-  with standstill as the simulator does), and in ``full`` operation last the engine's running
-  time without a stop (s, held at ``max(min_engine_on_s, sample time)``: 0 means off).
+  preview of steps k+1 .. k+N-1 (speed, then demand torque; perfect: past the cycle's end padded
+  with standstill as the simulator does; or a forecast, ``hevmpc.preview``), and in ``full``
+  operation last the engine's running time without a stop (s, held at
+  ``max(min_engine_on_s, sample time)``: 0 means off).
 - action, ``paper`` operation: ``[u]`` in [0, 1], the split Te / Td (the paper's Eq. 1).
 - action, ``full`` operation: ``[a, e]`` in [0, 1]^2: the engine is asked on when ``e >= 0.5``;
   ``a`` places the engine torque in the range the ECMS searches, from max(0, Td - Tm_max) to
@@ -37,6 +38,7 @@ from gymnasium import spaces
 
 from hevmpc.cycles.cycle import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Cycle
 from hevmpc.errors import InputError
+from hevmpc.preview import PERFECT, Forecaster, forecast_preview, make_forecaster
 from hevmpc.sim.simulator import DEFAULT_HORIZON, preview_windows
 from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
 from hevmpc.vehicle.plant import Plant, PreparedDrive, StepResult
@@ -107,7 +109,11 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
     ``cycles``: the drive set (``resolve_drives``); ``horizon``: N, the steps of preview counting
     the current one (1: none); ``soc0``: the initial SOC, or a (low, high) range drawn uniformly at
     each reset; ``soc_price_g``: the step price of a unit of SOC (default ``default_soc_price_g``);
-    ``terminal_price_g``: the price of a net drain at the end (default that price again).
+    ``terminal_price_g``: the price of a net drain at the end (default that price again);
+    ``preview``: ``"perfect"`` (the drive's true future), a forecaster or a kind
+    (``hevmpc.preview.make_forecaster``) whose forecast the observation's preview is made of,
+    once per drive and environment (a sampled forecaster's draw is then that drive's in every
+    episode).
     ``reset(options={"cycle": i})`` picks drive i of the set instead of drawing one."""
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - Gymnasium's class attribute
@@ -120,6 +126,7 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         soc0: float | tuple[float, float] = DEFAULT_SOC0,
         soc_price_g: float | None = None,
         terminal_price_g: float | None = None,
+        preview: str | Forecaster = PERFECT,
     ) -> None:
         from hevmpc.vehicle.registry import resolve_vehicle
 
@@ -143,6 +150,7 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._dt_s = float(self.vehicle.sample_time_s)
         op = self.vehicle.params.operation
         self._on_time_cap_s = max(float(op.min_engine_on_s), self._dt_s)
+        self.forecaster = make_forecaster(preview) if isinstance(preview, str) else preview
         self.cycles = resolve_drives(cycles)
         self._drives: list[_Drive | None] = [None] * len(self.cycles)
 
@@ -179,7 +187,11 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         n = demand.n_steps
         if n < 1:
             raise InputError(f"cycle {cycle.name!r}: no step to drive")
-        windows = preview_windows(demand, self.horizon)
+        if self.forecaster is None:
+            windows = preview_windows(demand, self.horizon)
+        else:
+            fields = ("speed_mps", "demand_torque_nm")
+            windows = forecast_preview(self.vehicle, cycle, self.forecaster, self.horizon, fields).windows
         parts = [
             np.zeros(n),
             demand.speed_mps,

@@ -21,6 +21,7 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.dp.reference import DpReference, dp_references
 from hevmpc.dp.settings import DpSettings
 from hevmpc.envs.env import DEFAULT_SOC0, HevEnergyEnv
+from hevmpc.preview import PERFECT, Forecaster
 from hevmpc.sim.simulator import DEFAULT_HORIZON, simulate
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -71,12 +72,14 @@ def evaluate(
     horizon: int = DEFAULT_HORIZON,
     soc0: float = DEFAULT_SOC0,
     dp_settings: DpSettings | None = None,
+    preview: str | Forecaster = PERFECT,
 ) -> list[CycleScore]:
     """Run ``policy`` (a callable obs -> action or an SB3 model) through ``HevEnergyEnv`` on each
-    drive of ``cycles`` from ``soc0``, and score it against the rule and the DP (module docstring)."""
+    drive of ``cycles`` from ``soc0`` (the observation's preview: ``preview``), and score it
+    against the rule and the DP (module docstring)."""
     from hevmpc.policies import make_policy
 
-    env = HevEnergyEnv(vehicle=vehicle, cycles=cycles, horizon=horizon, soc0=soc0)
+    env = HevEnergyEnv(vehicle=vehicle, cycles=cycles, horizon=horizon, soc0=soc0, preview=preview)
     act = _as_action_fn(policy)
     rule = make_policy("rule", env.vehicle)
     scores = []
