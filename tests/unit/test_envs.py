@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from tests.conftest import urban_cycle
 
 from hevmpc.envs import ENV_ID, HevEnergyEnv, evaluate
+from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
@@ -72,6 +73,21 @@ def test_out_of_box_action_is_counted_not_clipped():
         _, _, _, _, info = env.step(np.array([1.5], np.float32))
     assert info["violation"]
     assert env.trajectory()["u_request"][-1] == 1.5
+
+
+def test_reset_options_and_the_episode_end():
+    env = HevEnergyEnv(cycles=CYCLES)
+    _, info = env.reset(seed=0, options={"cycle": 1, "soc0": 0.55})
+    assert info == {"cycle": "urban-b", "soc": 0.55}
+    with pytest.raises(InputError, match="outside the SOC bounds"):
+        env.reset(options={"soc0": 1.5})
+    env.reset(options={"cycle": 0})
+    terminated = False
+    while not terminated:
+        _, _, terminated, _, info = env.step(np.array([0.5]))
+    assert info["summary"]["steps"] == CYCLES[0].n_steps
+    with pytest.raises(RuntimeError, match="reset first"):
+        env.step(np.array([0.5]))
 
 
 @pytest.mark.parametrize("vehicle", ["paper", "full"])

@@ -227,7 +227,15 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             index = int(self.np_random.integers(len(self.cycles)))
         lo, hi = self.soc0_range
-        soc = float(options.get("soc0", lo if lo == hi else self.np_random.uniform(lo, hi)))
+        if "soc0" in options:
+            soc = float(options["soc0"])
+            battery = self.vehicle.params.battery
+            if not battery.soc_lower <= soc <= battery.soc_upper:
+                raise InputError(
+                    f"soc0 {soc}: outside the SOC bounds [{battery.soc_lower}, {battery.soc_upper}]"
+                )
+        else:
+            soc = lo if lo == hi else float(self.np_random.uniform(lo, hi))
         self._drive = self.drive(index)
         self._k = 0
         self._soc = self._soc_initial = soc
@@ -241,6 +249,8 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("HevEnergyEnv.step before reset")
         k = self._k
         p = d.prepared
+        if k >= p.n_steps:
+            raise RuntimeError("HevEnergyEnv.step after the episode's end: reset first")
         soc = self._soc
         if self.full:
             u, engine_on = self._full_request(p, k, float(action[0]), float(action[1]))
