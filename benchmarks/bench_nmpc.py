@@ -247,7 +247,7 @@ def row(run: Run) -> dict[str, Any]:
         "build_s": run.build_s,
         "fuel_kg_soc_corrected": s["fuel_kg_soc_corrected"],
         "soc_final": s["soc_final"],
-        "rescues": run.rescues,
+        "rescues": run.rescues / len(run.compute_us),
         "fallbacks": s["fallbacks"],
         "constraint_violations": s["constraint_violations"],
     }
@@ -306,7 +306,7 @@ def main() -> None:
             f"| {r['model']:<10} | {name:<7} | {r['horizon']:>3} | {r['median_us']:>9.0f} | {ratio:>8} | "
             f"{r['p99_us']:>8.0f} | {r['max_us']:>8.0f} | {r['solve_median_us']:>12.0f} | "
             f"{r['build_s']:>7.2f} | "
-            f"{r['fuel_kg_soc_corrected']:>15.6f} | {r['rescues']:>7} | {r['fallbacks']:>9} | "
+            f"{r['fuel_kg_soc_corrected']:>15.6f} | {r['rescues']:>7.0f} | {r['fallbacks']:>9} | "
             f"{r['constraint_violations']:>10} |"
         )
     for r in rows:
