@@ -258,8 +258,7 @@ class NmpcPolicy(Policy):
         """Solver, lambda origin, the problem, the settings, and this drive's fallbacks and rescues."""
         return {
             "name": self.name,
-            "solver": self.solver.solver_name,
-            "rescue_solver": self.solver.rescue_name,
+            **self.solver.describe(),  # solver, solver_requested, rescue_solver, compiled
             "lambda_origin": self.lambda_origin,
             **self.problem.describe(),
             "settings": self.settings.model_dump(),
