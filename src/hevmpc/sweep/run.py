@@ -218,7 +218,8 @@ def open_sweep_dir(out: Path, identity: dict[str, Any], *, force: bool) -> None:
     (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
     if not marker.is_file():
         _write_atomic(marker, lambda p: p.write_text(json.dumps(identity, indent=2) + "\n"))
-    for stale in (out / PARTS_DIR).glob(".*.tmp-*"):
+    # what a killed run left half-written (the figures' temporary folders: write_report)
+    for stale in [*(out / PARTS_DIR).glob(".*.tmp-*"), *out.glob(f".{RESULTS_FILE}.tmp-*")]:
         stale.unlink(missing_ok=True)
 
 
