@@ -112,7 +112,8 @@ def write_figures(
             fuel=(FUEL, "sum"),
             **({"mode": (MODE, "first")} if MODE in frame else {}),
         )
-        totals = totals.reset_index()
+        counts = frame.groupby(["variant", "strategy"], sort=False)["cycle"].nunique().to_numpy()
+        totals = totals[counts == len(cycles)].reset_index()  # sums over every cycle only
         fig, axes = plt.subplots(1, len(strategies), figsize=(4.2 * len(strategies), 3.4), squeeze=False)
         for j, s in enumerate(strategies):
             ax = axes[0, j]
