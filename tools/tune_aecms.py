@@ -40,6 +40,8 @@ reference cycle, as in the paper's operation) at the SOC it started from (``--ec
     .venv/bin/python tools/tune_aecms.py              # tune (about 5 minutes on one core)
     .venv/bin/python tools/tune_aecms.py --evaluate   # evaluate the shipped values
     .venv/bin/python tools/tune_aecms.py --vehicle full [--rule | --ecms]
+    .venv/bin/python tools/tune_aecms.py --vehicle full --evaluate   # docs/strategies.md's table
+    .venv/bin/python tools/tune_aecms.py --vehicle full --sweep      # the DP's start-cost sweep
 """
 
 from __future__ import annotations
@@ -58,8 +60,7 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.registry import resolve_cycle
 from hevmpc.cycles.route import list_builtin_drives
 from hevmpc.cycles.standard import STANDARD_CYCLE_NAMES
-from hevmpc.dp.full import solve_full_dp
-from hevmpc.dp.reference import reference_settings
+from hevmpc.dp.reference import dp_reference, dp_references
 from hevmpc.dp.settings import DpSettings, default_dp_settings, with_overrides
 from hevmpc.dp.solver import solve_dp
 from hevmpc.policies import make_policy
@@ -253,10 +254,10 @@ class Tuner:
                 best = s
         return best
 
-    def compass(self, start: Score) -> Score:
+    def compass(self, start: Score, min_s0_step: float = COMPASS_MIN_S0_STEP) -> Score:
         best = start
         steps = list(COMPASS_STEPS)
-        while steps[0] >= COMPASS_MIN_S0_STEP:
+        while steps[0] >= min_s0_step:
             c = best.candidate
             trials = []
             for sign in (1.0, -1.0):
@@ -316,7 +317,7 @@ def tune(vehicle: Vehicle) -> None:
         sys.exit("no coarse-grid point meets the constraints")
     print(f"coarse grid: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
     report(coarse, names)
-    best = tuner.compass(coarse)
+    best = tuner.compass(coarse, FULL_COMPASS_MIN_S0_STEP)
     print(f"after the compass search: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
     report(best, names)
     feasible = [s for s in tuner.scores.values() if math.isfinite(s.excess_kg)]
@@ -370,16 +371,20 @@ def evaluate(vehicle: Vehicle) -> None:
 
 # -- full-hybrid operation ------------------------------------------------------------------------
 
-FULL_DP_TARGETS = (0.56, 0.58, 0.60, 0.62, 0.64)
-FULL_COARSE_S0 = (4.0, 4.5, 5.0, 5.5, 6.0)
+FULL_DP_TARGETS = (0.57, 0.60, 0.63)
+FULL_NEC_LIMIT_PCT = 1.0
+"""Full operation: J1711's own 1 % on every trained drive (no grid point held 0.5 % on all six:
+engine runs charge in blocks, so a drive's end falls at a random phase of the SOC swing)."""
+FULL_COARSE_S0 = (2.8, 3.1, 3.4, 3.7)
 FULL_COARSE_KP = (5.0, 10.0, 20.0)
-FULL_COARSE_KI = (0.0, 0.003, 0.01)
+FULL_COARSE_KI = (0.0, 0.005)
+FULL_COMPASS_MIN_S0_STEP = 0.0125
 FULL_RULE_GRID = {
-    "electric_launch_speed_kph": (15.0, 25.0, 35.0),
+    "electric_launch_speed_kph": (15.0, 30.0),
     "engine_on_speed_kph": (50.0, 70.0),
-    "engine_off_torque_fraction": (0.2, 0.35, 0.5),
+    "engine_off_torque_fraction": (0.25, 0.45),
     "min_torque_fraction": (0.3, 0.5),
-    "charge_torque_nm": (20.0, 40.0, 60.0),
+    "charge_torque_nm": (20.0, 50.0),
 }
 """The rule's coarse grid; soc_low and soc_high stay as shipped (0.5, 0.7)."""
 
@@ -388,13 +393,10 @@ class FullDpFuelTable(DpFuelTable):
     """Full-operation DP fuel (kg) of each drive from SOC 0.6 against the DP's own final SOC."""
 
     def __init__(self, vehicle: Vehicle, drives: dict[str, Cycle]) -> None:
-        settings = reference_settings(None, vehicle)
         self.points: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for name, cycle in drives.items():
-            runs = [
-                solve_full_dp(vehicle, cycle, soc0=SOC_START, soc_target=t, settings=settings)
-                for t in FULL_DP_TARGETS
-            ]
+            # the fair reference's own solves, cached on disk ($HEVMPC_CACHE_DIR)
+            runs = [r for r in dp_references(vehicle, cycle, SOC_START, list(FULL_DP_TARGETS)) if r]
             soc = np.array([r.soc_final for r in runs])
             order = np.argsort(soc)
             self.points[name] = (soc[order], np.array([r.fuel_kg for r in runs])[order])
@@ -425,7 +427,22 @@ def drive_score(
 
 
 class FullTuner(Tuner):
-    """The A-ECMS search of ``Tuner`` on ``[aecms.full]``."""
+    """The A-ECMS search of ``Tuner`` on ``[aecms.full]``, to J1711's 1 % (``FULL_NEC_LIMIT_PCT``)."""
+
+    def score(self, c: Candidate) -> Score:
+        if c in self.scores:
+            return self.scores[c]
+        fuel, excess, necs = drive_score(
+            self.vehicle, self.drives, self.dp, AecmsPolicy(self.vehicle, self.settings(c))
+        )
+        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= FULL_NEC_LIMIT_PCT
+        score = Score(c, fuel, excess if math.isfinite(excess) else math.inf, necs, feasible)
+        self.scores[c] = score
+        print(
+            f"  {c}: excess {score.excess_kg * 1e3:.2f} g, max |NEC| {max(abs(n) for n in necs):.2f} %",
+            flush=True,
+        )
+        return score
 
     def settings(self, c: Candidate) -> AecmsSettings:
         update = {"equivalence_factor": c.s0, "soc_feedback_gain": c.kp, "soc_integral_gain_per_s": c.ki}
@@ -458,7 +475,7 @@ def tune_full(vehicle: Vehicle, what: str) -> None:
         sys.exit("no coarse-grid point meets the constraints")
     print(f"coarse grid: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
     report(coarse, names)
-    best = tuner.compass(coarse)
+    best = tuner.compass(coarse, FULL_COMPASS_MIN_S0_STEP)
     print(f"after the compass search: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
     report(best, names)
 
@@ -476,7 +493,11 @@ def tune_rule_full(vehicle: Vehicle, drives: dict[str, Cycle], dp: DpFuelTable) 
         policy = RulePolicy(vehicle, base.model_copy(update={"full": full}))
         fuel, excess, necs = drive_score(vehicle, drives, dp, policy)
         tried += 1
-        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= NEC_TUNING_LIMIT_PCT
+        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= FULL_NEC_LIMIT_PCT
+        print(
+            f"  {update}: excess {excess * 1e3:.2f} g, max |NEC| {max(abs(n) for n in necs):.2f} %",
+            flush=True,
+        )
         if feasible and (best is None or excess < best[0]):
             best = (excess, full, fuel, necs)
     if best is None:
@@ -506,17 +527,68 @@ def tune_ecms_full(vehicle: Vehicle) -> None:
     print(f"[ecms.full] s0 = {0.5 * (lo + hi):.4f} ends {cycle.name} at SOC_ref from SOC_ref")
 
 
+FULL_EVALUATION_CYCLES = ("udds", "wltc3", "route-trained-01", "route-untrained-01")
+FULL_STRATEGIES = ("rule", "ecms", "aecms", "dp")
+START_COST_FACTORS = (0.5, 1.0, 2.0, 4.0)
+
+
+def evaluate_full(vehicle: Vehicle) -> None:
+    """Rule, ECMS, A-ECMS and DP in full operation from SOC 0.6, each against the DP at its own
+    final SOC (``hevmpc.dp.reference``, as ``simulate --dp-reference``)."""
+    print(
+        f"{'cycle':20} {'strategy':8} {'fuel g':>8} {'L/100km':>7} {'SOC end':>8} {'NEC %':>7} "
+        f"{'vs DP %':>8} {'starts':>6} {'st/km':>6} {'on s':>6} {'viol':>4}"
+    )
+    for name in FULL_EVALUATION_CYCLES:
+        cycle = resolve_cycle(name)
+        for strategy in FULL_STRATEGIES:
+            options: dict[str, object] = {"cycle": cycle, "soc0": SOC_START} if strategy == "dp" else {}
+            t = simulate(cycle, make_policy(strategy, vehicle, **options), soc0=SOC_START)
+            s = t.summary()
+            ref = dp_reference(vehicle, cycle, t.soc_initial, t.soc_final)
+            gap = math.nan if ref is None else 100.0 * (t.fuel_kg / ref.fuel_kg - 1.0)
+            print(
+                f"{name:20} {strategy:8} {t.fuel_kg * 1e3:8.1f} {s['fuel_l_per_100km']:7.2f} "
+                f"{t.soc_final:8.4f} {s['nec_pct']:+7.2f} {gap:+8.2f} {s['engine_starts']:6d} "
+                f"{s['engine_starts_per_km']:6.2f} {s['engine_on_s']:6.0f} "
+                f"{s['constraint_violations'] + s['overrides']:4d}",
+                flush=True,
+            )
+
+
+def start_cost_sweep(vehicle: Vehicle) -> None:
+    """The full DP with ``operation.engine_start_fuel_g`` x 0.5, 1, 2, 4 from SOC 0.6."""
+    print("DP start-cost sweep (engine_start_fuel_g x factor), from SOC 0.6:")
+    grams = vehicle.params.operation.engine_start_fuel_g
+    print(
+        f"{'cycle':20} {'factor':>6} {'start g':>7} {'fuel g':>8} {'SOC end':>8} {'starts':>6} {'st/km':>6}"
+    )
+    for name in FULL_EVALUATION_CYCLES:
+        cycle = resolve_cycle(name)
+        for factor in START_COST_FACTORS:
+            swept = vehicle.with_params({"operation.engine_start_fuel_g": factor * grams})
+            t = simulate(cycle, make_policy("dp", swept, cycle=cycle, soc0=SOC_START), soc0=SOC_START)
+            s = t.summary()
+            print(
+                f"{name:20} {factor:6.1f} {factor * grams:7.2f} {t.fuel_kg * 1e3:8.1f} {t.soc_final:8.4f} "
+                f"{s['engine_starts']:6d} {s['engine_starts_per_km']:6.2f}",
+                flush=True,
+            )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped [aecms] values")
+    parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped values")
     parser.add_argument("--vehicle", choices=("paper", "full"), default="paper", help="operation to tune")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--rule", action="store_true", help="full: tune [rule.full] instead")
     group.add_argument("--ecms", action="store_true", help="full: tune [ecms.full]'s s0 instead")
+    group.add_argument("--sweep", action="store_true", help="full: the DP's start-cost sweep")
     args = parser.parse_args(argv)
     if args.vehicle == "full":
-        if args.evaluate:
-            sys.exit("--evaluate is the paper operation's; full operation: docs/strategies.md")
+        if args.evaluate or args.sweep:
+            (start_cost_sweep if args.sweep else evaluate_full)(resolve_vehicle("full"))
+            return
         tune_full(resolve_vehicle("full"), "rule" if args.rule else "ecms" if args.ecms else "aecms")
         return
     vehicle = Vehicle.default()

@@ -18,9 +18,13 @@ In full-hybrid operation (``operation.mode = "full"``, ``[ecms.full]``) the cand
 engine off (the motor alone, if its torque and the battery allow) and the engine on with its
 torque on a grid from max(0, Td - Tm_max) to min(Te_max, Td + T_gen) (u = Te/Td; u > 1 charges,
 load-point shifting), all within the plant's battery power bounds (``Plant.power_bounds_w``, the
-accessory load included). The same cost picks one; a start's fuel (``engine_start_fuel_g``) is
-added to every engine-on candidate while the engine is off, which is also what keeps a running
-engine from stopping and restarting at every small change. The minimum on-time is the plant's
+accessory load included). The same cost picks one; while the engine is off, every engine-on
+candidate also pays for the start: its fuel (``engine_start_fuel_g``) spread over the minimum
+on-time that a start commits the engine to (one step's share, dt / min_engine_on_s, the step's
+cost standing for each step of that run; all of it without a minimum on-time). Counting the
+whole start in one step would weigh it against one step's saving only: measured on UDDS, the
+engine then starts late, the battery runs down and the charge-sustaining s0 rises to about 5,
+twice the gap to the DP (docs/strategies.md, "Full operation"). The minimum on-time is the plant's
 own rule: while ``Plant.may_stop`` forbids a stop (``Observation.engine_on_time_s``), engine off
 is no candidate, and in braking the engine is asked to stay on (declutched, idling); otherwise
 it is off in braking and at standstill. The full operation minimises on the component maps.
@@ -56,6 +60,8 @@ class FullCandidates:
         self.start_fuel_g = float(op.engine_start_fuel_g)
         self._unit = np.linspace(0.0, 1.0, engine_torque_points)
         self._dt = float(vehicle.sample_time_s)
+        self.start_share = min(1.0, self._dt / op.min_engine_on_s) if op.min_engine_on_s > 0 else 1.0
+        """The share of a start's fuel one step's decision pays: dt over the minimum on-time."""
 
     def may_stop(self, obs: Observation) -> bool:
         """Whether the engine may be off in this step (the plant's minimum on-time)."""
@@ -175,7 +181,7 @@ class EcmsPolicy(Policy):
         te, fuel_gps, power, ok = c.engine_on(obs)
         if not ok.any():
             return Decision(1.0, fallback=True, engine_on=True)
-        start_g = c.start_fuel_g if obs.engine_on_time_s <= 0.0 else 0.0
+        start_g = c.start_share * c.start_fuel_g if obs.engine_on_time_s <= 0.0 else 0.0
         cost = fuel_gps * self._dt + start_g - price * (c.soc_next(obs.soc, power) - obs.soc)
         cost = np.where(ok, cost, np.inf)
         i = int(np.argmin(cost))
