@@ -1,7 +1,7 @@
 """Forecast step cost: one forecaster call (the next N steps' speed and acceleration from the
 samples seen so far), timed per step with ``perf_counter_ns`` over a drive.
 
-Goal (issue 17): the ``markov`` forecast at most 20 us median per step (N = 10). Also reported:
+Goal (issue 17): the ``markov`` forecast at most 20 us median per step (N = 10), ``nn`` 50 us. Also reported:
 the whole forecast preview of the drive (every step's forecast plus the demand, shaft speeds and
 limits through ``Vehicle.demand_from_speed``, done once before the closed loop), per step.
 
@@ -23,27 +23,36 @@ import time
 
 import numpy as np
 
+from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.registry import resolve_cycle
 from hevmpc.preview import (
     ConstantForecaster,
     DecayForecaster,
     Forecaster,
     forecast_preview,
+    make_forecaster,
     shipped_predictor,
 )
+from hevmpc.preview.predictor import route_of
 from hevmpc.sim.simulator import _PREVIEW_FIELDS
 from hevmpc.vehicle.vehicle import Vehicle
 
 GOAL_MARKOV_US = 20.0
 
 
-def step_costs_us(forecaster: Forecaster, speed: np.ndarray, horizon: int, dt: float) -> np.ndarray:
+def step_costs_us(forecaster: Forecaster, cycle: Cycle, horizon: int) -> np.ndarray:
+    """Each step's forecast call, with the route position on a route drive (as the simulator)."""
+    speed = cycle.speed_mps
+    dt = float(cycle.sample_time_s)
+    position = np.concatenate([[0.0], np.cumsum(cycle.mean_speed_mps) * dt])
+    on_route = route_of(cycle) is not None
     forecaster.reset()
     out = np.empty(len(speed) - 1)
     for k in range(len(speed) - 1):
         seen = speed[: k + 2]
+        pos = float(position[k + 1]) if on_route else None
         t0 = time.perf_counter_ns()
-        forecaster.forecast(seen, horizon, dt)
+        forecaster.forecast(seen, horizon, dt, pos)
         out[k] = (time.perf_counter_ns() - t0) / 1000.0
     return out
 
@@ -60,19 +69,20 @@ def main() -> None:
         return
     vehicle = Vehicle.default()
     cycle = resolve_cycle(args.cycle)
-    dt = float(cycle.sample_time_s)
     print(f"{platform.processor() or platform.machine()}, Python {platform.python_version()}")
     print(f"{cycle.name}: {cycle.n_steps} steps, N = {args.horizon}, best of {args.repeats} drives")
     print(f"{'forecaster':<18} {'median_us':>9} {'p99_us':>8} {'preview_us_per_step':>20}")
-    kinds: list[tuple[str, Forecaster]] = [
+    kinds: list[tuple[str, Forecaster | None]] = [
         ("constant", ConstantForecaster()),
         ("decay", DecayForecaster()),
         ("markov", shipped_predictor()),
         ("markov (sampled)", shipped_predictor(sample=True, seed=0)),
+        ("nn", make_forecaster("nn")),
     ]
     verdict = ""
     for label, forecaster in kinds:
-        runs = [step_costs_us(forecaster, cycle.speed_mps, args.horizon, dt) for _ in range(args.repeats)]
+        assert forecaster is not None
+        runs = [step_costs_us(forecaster, cycle, args.horizon) for _ in range(args.repeats)]
         best = min(runs, key=lambda r: float(np.median(r)))
         whole = []
         for _ in range(args.repeats):
@@ -98,6 +108,7 @@ def _previews() -> list[tuple[str, Forecaster | None]]:
         ("decay", DecayForecaster()),
         ("markov", shipped_predictor()),
         ("markov-sampled", shipped_predictor(sample=True, seed=0)),
+        ("nn", make_forecaster("nn")),
     ]
 
 
@@ -122,7 +133,7 @@ def study(horizon: int) -> None:
             sq = np.zeros(horizon)
             count = np.zeros(horizon)
             for cycle in cycles:
-                speed, _ = forecast_drive(forecaster, cycle, horizon)
+                speed, _ = forecast_drive(forecaster, cycle, horizon, route_known=route_of(cycle) is not None)
                 err = (speed - true_future(cycle, horizon)) ** 2
                 sq += np.nansum(err, axis=0)
                 count += np.isfinite(err).sum(axis=0)

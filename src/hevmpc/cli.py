@@ -163,15 +163,15 @@ def simulate(
         typer.Option(
             "--preview",
             help="What the strategy is told of the next N steps: perfect (the cycle's true future), "
-            "constant, decay or markov (forecasts from the past only).",
+            "constant, decay, markov or nn (forecasts from the past only).",
         ),
     ] = "perfect",
     predictor: Annotated[
         Path | None,
         typer.Option(
             "--predictor",
-            help="Predictor folder (hevmpc predict fit) for --preview markov or decay; default: the "
-            "one shipped for the default route.",
+            help="Predictor folder (hevmpc predict fit) for --preview markov, decay or nn; default: "
+            "the one shipped for the default route (decay: the documented time constant).",
         ),
     ] = None,
 ) -> None:

@@ -18,7 +18,9 @@ from hevmpc.preview import (
     ConstantForecaster,
     DecayForecaster,
     MarkovForecaster,
+    NeuralForecaster,
     fit_markov,
+    fit_neural,
     forecast_drive,
     forecast_preview,
     load_predictor,
@@ -59,6 +61,7 @@ def forecasters() -> list:
         DecayForecaster(),
         shipped_predictor(),
         shipped_predictor(sample=True, seed=3),
+        make_forecaster("nn"),
     ]
 
 
@@ -137,6 +140,21 @@ def test_seeded_sampling_is_reproducible():
     assert np.array_equal(first, repeat)
 
 
+def test_nn_reads_the_route_position_and_round_trips(tmp_path):
+    drives = [urban_cycle(150, 10.0, name="a"), urban_cycle(150, 14.0, name="b")]
+    fitted = fit_neural(drives, HORIZON, route="somewhere", iterations=30)
+    samples = drives[0].speed_mps[:50]
+    on_route = fitted.forecast(samples, HORIZON, 1.0, 400.0)
+    elsewhere = fitted.forecast(samples, HORIZON, 1.0, 900.0)
+    assert not np.array_equal(on_route[0], elsewhere[0])
+    (tmp_path / PREDICTOR_FILE).write_text(json.dumps(predictor_data(fitted)))
+    loaded = load_predictor(tmp_path)
+    assert isinstance(loaded, NeuralForecaster) and loaded.route == "somewhere"
+    np.testing.assert_allclose(loaded.forecast(samples, HORIZON, 1.0, 400.0)[0], on_route[0], atol=1e-5)
+    longer = loaded.forecast(samples, HORIZON + 4, 1.0, None)[0]
+    assert longer.shape == (HORIZON + 4,)
+
+
 def test_predictor_round_trip(tmp_path):
     forecaster = MarkovForecaster(fit_markov([urban_cycle(300)], route="somewhere"))
     (tmp_path / PREDICTOR_FILE).write_text(json.dumps(predictor_data(forecaster)))
@@ -158,7 +176,7 @@ def _one_line(exc: pytest.ExceptionInfo[InputError]) -> str:
         ("not json", "cannot read predictor"),
         ('{"format": "other"}', "not a predictor"),
         ('{"format": "hevmpc-predictor-1", "kind": "markov", "sample_time_s": 1.0}', "malformed predictor"),
-        ('{"format": "hevmpc-predictor-1", "kind": "nn", "sample_time_s": 1.0}', "kind 'nn'"),
+        ('{"format": "hevmpc-predictor-1", "kind": "rnn", "sample_time_s": 1.0}', "kind 'rnn'"),
     ],
 )
 def test_bad_predictor_file_is_refused_in_one_line(tmp_path, text, match):
@@ -228,7 +246,7 @@ def test_predict_fit_writes_a_predictor_simulate_reads(tmp_path, capsys, kind):
     if isinstance(forecaster, DecayForecaster):
         assert 0.25 <= forecaster.time_constant_s <= 60.0
     with pytest.raises(SystemExit) as done:
-        main(["predict", "fit", "--kind", "nn", "--drives", str(drives), "--out", str(tmp_path / "x")])
+        main(["predict", "fit", "--kind", "constant", "--drives", str(drives), "--out", str(tmp_path / "x")])
     assert done.value.code == 2
 
 

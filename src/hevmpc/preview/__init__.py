@@ -3,8 +3,8 @@
 The simulator (``hevmpc.sim.simulate(..., preview=...)``) builds the observation's preview from a
 forecast instead of the cycle's true future; the plant still drives the true cycle. Kinds:
 ``perfect`` (the true future, the paper's assumption), ``constant``, ``decay``, ``markov``
-(``hevmpc.preview.forecasters``); predictor folders and the shipped predictor in
-``hevmpc.preview.predictor``; ``hevmpc predict fit`` in ``hevmpc.preview.cli``.
+(``hevmpc.preview.forecasters``), ``nn`` (``hevmpc.preview.neural``); predictor folders and the
+shipped predictors in ``hevmpc.preview.predictor``; ``hevmpc predict fit`` in ``hevmpc.preview.cli``.
 """
 
 from hevmpc.preview.forecasters import (
@@ -20,6 +20,7 @@ from hevmpc.preview.forecasters import (
     forecast_drive,
     forecast_rmse_mps,
 )
+from hevmpc.preview.neural import NeuralForecaster, fit_neural
 from hevmpc.preview.predictor import (
     PERFECT,
     PREVIEW_KINDS,
@@ -42,8 +43,10 @@ __all__ = [
     "MarkovBins",
     "MarkovChain",
     "MarkovForecaster",
+    "NeuralForecaster",
     "fit_decay",
     "fit_markov",
+    "fit_neural",
     "forecast_drive",
     "forecast_preview",
     "forecast_rmse_mps",

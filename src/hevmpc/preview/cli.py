@@ -11,6 +11,7 @@ from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.outputs import atomic_output_dir, check_output_dir
 from hevmpc.preview.forecasters import DecayForecaster, MarkovForecaster, fit_decay, fit_markov
+from hevmpc.preview.neural import NeuralForecaster, fit_neural
 from hevmpc.preview.predictor import FITTED_KINDS, PREDICTOR_FILE, route_of, save_predictor
 
 predict_app = typer.Typer(no_args_is_help=True, help="Forecasters of the preview (imperfect preview).")
@@ -45,7 +46,7 @@ def _drives(folder: Path | None) -> tuple[list[Cycle], str | None]:
 @predict_app.command("fit")
 def fit_command(
     out: Annotated[Path, typer.Option("--out", help="Predictor folder to write (predictor.json).")],
-    kind: Annotated[str, typer.Option("--kind", help="markov or decay.")] = "markov",
+    kind: Annotated[str, typer.Option("--kind", help="markov, decay or nn.")] = "markov",
     drives: Annotated[
         Path | None,
         typer.Option(
@@ -54,7 +55,9 @@ def fit_command(
             "default: the built-in trained drives of the default route.",
         ),
     ] = None,
-    horizon: Annotated[int, typer.Option("--horizon", help="Horizon N the decay is fitted over.")] = 10,
+    horizon: Annotated[
+        int, typer.Option("--horizon", help="Horizon N the decay or the network is fitted over.")
+    ] = 10,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Fit a forecaster on training drives and write its predictor folder."""
@@ -64,9 +67,11 @@ def fit_command(
         raise InputError(f"--horizon {horizon}: must be at least 2")
     check_output_dir(out, force=force)
     cycles, route = _drives(drives)
-    forecaster: MarkovForecaster | DecayForecaster
+    forecaster: MarkovForecaster | DecayForecaster | NeuralForecaster
     if kind == "markov":
         forecaster = MarkovForecaster(fit_markov(cycles, route=route))
+    elif kind == "nn":
+        forecaster = fit_neural(cycles, horizon, route=route)
     else:
         forecaster = fit_decay(cycles, horizon, route=route)
     with atomic_output_dir(out, force=force) as tmp:

@@ -77,25 +77,34 @@ class Forecaster(ABC):
     ) -> tuple[FloatArray, FloatArray]:
         """Steps k .. k+N-1's speed (mean of each step's samples) and acceleration from the
         samples v_0 .. v_{k+1} (``speed_samples_mps``, at least two); element 0 is step k."""
-        del position_m  # known on a route; no kind here reads it
+        del position_m  # known on a route; these kinds do not read it
         v_now = float(speed_samples_mps[-2])
         v_next = float(speed_samples_mps[-1])
         accel = (v_next - v_now) / dt
-        speed_out = [0.5 * (v_now + v_next)]
-        accel_out = [accel]
-        v = v_next
-        for a in self.future_accel(v_next, accel, horizon - 1, dt):
-            v_end = v + a * dt
-            if v_end < 0.0:  # a forecast stops, it never reverses
-                v_end, a = 0.0, -v / dt
-            speed_out.append(0.5 * (v + v_end))
-            accel_out.append(a)
-            v = v_end
-        return np.array(speed_out), np.array(accel_out)
+        return integrate(v_now, v_next, self.future_accel(v_next, accel, horizon - 1, dt), dt)
 
     def describe(self) -> dict[str, object]:
         """Settings that identify the forecaster in a summary."""
         return {"kind": self.kind}
+
+
+def integrate(
+    v_now: float, v_next: float, future_accel: list[float], dt: float
+) -> tuple[FloatArray, FloatArray]:
+    """The current step (``v_now`` to ``v_next``) and then the forecast accelerations integrated
+    from ``v_next``, as step speeds and accelerations; a forecast stops, it never reverses."""
+    accel = (v_next - v_now) / dt
+    speed_out = [0.5 * (v_now + v_next)]
+    accel_out = [accel]
+    v = v_next
+    for a in future_accel:
+        v_end = v + a * dt
+        if v_end < 0.0:
+            v_end, a = 0.0, -v / dt
+        speed_out.append(0.5 * (v + v_end))
+        accel_out.append(a)
+        v = v_end
+    return np.array(speed_out), np.array(accel_out)
 
 
 class ConstantForecaster(Forecaster):

@@ -1,12 +1,12 @@
 """Predictor folders, the shipped predictor, forecasters by kind, and the forecast preview.
 
 A predictor folder (``hevmpc predict fit``) holds ``predictor.json``: the kind (``markov`` or
-``decay``), the route and sample time it was fitted for, the drives, and the fitted numbers (a
+``decay`` or ``nn``), the route and sample time it was fitted for, the drives, and the fitted numbers (a
 chain's counts as sparse ``[speed bin, accel bin, next accel bin, count]`` rows). A forecaster is
 refused (``InputError``) for a vehicle of another sample time or a route drive of another route.
-The package ships one for the default route (``default_markov.json``), fitted on the built-in
-trained drives ``route-trained-01 .. 06`` (regenerate: ``hevmpc predict fit --kind markov
---out DIR`` and copy ``DIR/predictor.json``).
+The package ships a ``markov`` and an ``nn`` one for the default route (``default_markov.json``,
+``default_nn.json``), fitted on the built-in trained drives ``route-trained-01 .. 06``
+(regenerate: ``hevmpc predict fit --kind KIND --out DIR`` and copy ``DIR/predictor.json``).
 """
 
 from __future__ import annotations
@@ -33,14 +33,17 @@ from hevmpc.preview.forecasters import (
     forecast_drive,
     forecast_rmse_mps,
 )
+from hevmpc.preview.neural import NeuralForecaster
 from hevmpc.vehicle.vehicle import Vehicle
 
+Fitted = DecayForecaster | MarkovForecaster | NeuralForecaster
+
 PERFECT = "perfect"
-PREVIEW_KINDS = (PERFECT, "constant", "decay", "markov")
-FITTED_KINDS = ("markov", "decay")
+PREVIEW_KINDS = (PERFECT, "constant", "decay", "markov", "nn")
+FITTED_KINDS = ("markov", "decay", "nn")
 PREDICTOR_FILE = "predictor.json"
 FORMAT = "hevmpc-predictor-1"
-SHIPPED = "default_markov.json"
+SHIPPED = {"markov": "default_markov.json", "nn": "default_nn.json"}
 _ROUTE_SOURCE = re.compile(r"SUMO drive of route (\S+)")
 
 
@@ -50,8 +53,15 @@ def route_of(cycle: Cycle) -> str | None:
     return match.group(1) if match else None
 
 
-def predictor_data(forecaster: DecayForecaster | MarkovForecaster) -> dict[str, Any]:
+def predictor_data(forecaster: Fitted) -> dict[str, Any]:
     """The JSON of a fitted forecaster (what ``save_predictor`` writes)."""
+    if isinstance(forecaster, NeuralForecaster):
+        return {
+            "format": FORMAT,
+            "kind": "nn",
+            **forecaster.provenance,
+            "weights": {k: np.round(v, 7).tolist() for k, v in forecaster.weights().items()},
+        }
     if isinstance(forecaster, MarkovForecaster):
         c = forecaster.chain
         nz = np.argwhere(c.counts > 0)
@@ -81,7 +91,7 @@ def predictor_data(forecaster: DecayForecaster | MarkovForecaster) -> dict[str, 
     }
 
 
-def save_predictor(forecaster: DecayForecaster | MarkovForecaster, out_dir: str | Path) -> Path:
+def save_predictor(forecaster: Fitted, out_dir: str | Path) -> Path:
     """Write ``predictor.json`` into ``out_dir``."""
     path = Path(out_dir) / PREDICTOR_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -89,7 +99,7 @@ def save_predictor(forecaster: DecayForecaster | MarkovForecaster, out_dir: str 
     return path
 
 
-def _from_data(data: Any, label: str, *, sample: bool, seed: int) -> DecayForecaster | MarkovForecaster:
+def _from_data(data: Any, label: str, *, sample: bool, seed: int) -> Fitted:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError(f"{label}: not a predictor (format is not {FORMAT!r})")
     try:
@@ -104,6 +114,10 @@ def _from_data(data: Any, label: str, *, sample: bool, seed: int) -> DecayForeca
                 horizon_fitted=data.get("horizon_fitted"),
                 drives=list(data.get("drives", [])),
             )
+        if kind == "nn":
+            provenance = {k: v for k, v in data.items() if k not in ("format", "kind", "weights")}
+            weights = {k: np.asarray(v, dtype=float) for k, v in data["weights"].items()}
+            return NeuralForecaster(weights, **provenance)
         if kind != "markov":
             raise InputError(f"{label}: kind {kind!r} is not one of {', '.join(FITTED_KINDS)}")
         bins = MarkovBins(**data["bins"])
@@ -127,7 +141,7 @@ def _from_data(data: Any, label: str, *, sample: bool, seed: int) -> DecayForeca
 
 def load_predictor(
     path: str | Path, *, sample: bool = False, seed: int = 0
-) -> DecayForecaster | MarkovForecaster:
+) -> DecayForecaster | MarkovForecaster | NeuralForecaster:
     """A forecaster from a predictor folder (or its ``predictor.json``)."""
     path = Path(path)
     file = path / PREDICTOR_FILE if path.is_dir() else path
@@ -142,10 +156,15 @@ def load_predictor(
 
 def shipped_predictor(*, sample: bool = False, seed: int = 0) -> MarkovForecaster:
     """The Markov forecaster shipped for the default route."""
-    text = resources.files("hevmpc.preview").joinpath(SHIPPED).read_text()
-    forecaster = _from_data(json.loads(text), f"hevmpc/preview/{SHIPPED}", sample=sample, seed=seed)
+    forecaster = _shipped("markov", sample=sample, seed=seed)
     assert isinstance(forecaster, MarkovForecaster)
     return forecaster
+
+
+def _shipped(kind: str, *, sample: bool = False, seed: int = 0) -> Fitted:
+    name = SHIPPED[kind]
+    text = resources.files("hevmpc.preview").joinpath(name).read_text()
+    return _from_data(json.loads(text), f"hevmpc/preview/{name}", sample=sample, seed=seed)
 
 
 def make_forecaster(
@@ -168,7 +187,7 @@ def make_forecaster(
         if forecaster.kind != kind:
             raise InputError(f"{predictor}: a {forecaster.kind} predictor, not a {kind} one")
         return forecaster
-    return DecayForecaster() if kind == "decay" else shipped_predictor(sample=sample, seed=seed)
+    return DecayForecaster() if kind == "decay" else _shipped(kind, sample=sample, seed=seed)
 
 
 def check_forecaster(forecaster: Forecaster, vehicle: Vehicle, cycle: Cycle) -> None:
