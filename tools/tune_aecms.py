@@ -53,6 +53,7 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -375,18 +376,22 @@ FULL_DP_TARGETS = (0.57, 0.60, 0.63)
 FULL_NEC_LIMIT_PCT = 1.0
 """Full operation: J1711's own 1 % on every trained drive (no grid point held 0.5 % on all six:
 engine runs charge in blocks, so a drive's end falls at a random phase of the SOC swing)."""
-FULL_COARSE_S0 = (2.8, 3.1, 3.4, 3.7)
-FULL_COARSE_KP = (5.0, 10.0, 20.0)
-FULL_COARSE_KI = (0.0, 0.005)
-FULL_COMPASS_MIN_S0_STEP = 0.0125
-FULL_RULE_GRID = {
+FULL_COARSE_S0 = (2.4, 2.8, 3.2)
+FULL_COARSE_KP = (10.0, 20.0)
+FULL_COARSE_KI = (0.005,)
+FULL_START_SHARES = (0.2, 0.5, 1.0)
+"""``start_fuel_share``: the minimum on-time's share, a half, all of a start's fuel."""
+FULL_COMPASS_MIN_S0_STEP = 0.05
+"""One round of compass steps (s0 0.05, kp x 2^0.5, ki 0.003) around the best grid point."""
+FULL_RULE_GRID: dict[str, tuple[Any, ...]] = {
     "electric_launch_speed_kph": (15.0, 30.0),
-    "engine_on_speed_kph": (50.0, 70.0),
-    "engine_off_torque_fraction": (0.25, 0.45),
-    "min_torque_fraction": (0.3, 0.5),
-    "charge_torque_nm": (20.0, 50.0),
+    "engine_on_speed_kph": (60.0, 90.0),
+    "engine_off_torque_fraction": (0.35,),
+    "min_torque_fraction": (0.3,),
+    "charge_torque_nm": (50.0, 100.0),
+    "soc_band": ((0.5, 0.7), (0.55, 0.65)),
 }
-"""The rule's coarse grid; soc_low and soc_high stay as shipped (0.5, 0.7)."""
+"""The rule's coarse grid (``soc_band``: soc_low, soc_high)."""
 
 
 class FullDpFuelTable(DpFuelTable):
@@ -466,14 +471,25 @@ def tune_full(vehicle: Vehicle, what: str) -> None:
         tune_rule_full(vehicle, drives, dp)
         print(f"({time.perf_counter() - t0:.0f} s)")
         return
-    tuner = FullTuner(vehicle, drives, default_settings().aecms, dp)
-    coarse = tuner.grid(
-        Candidate(s0, kp, ki)
-        for s0, kp, ki in itertools.product(FULL_COARSE_S0, FULL_COARSE_KP, FULL_COARSE_KI)
-    )
-    if coarse is None:
+    shipped = default_settings().aecms
+    found: list[tuple[Score, FullTuner]] = []
+    for share in FULL_START_SHARES:
+        full = shipped.full.model_copy(update={"start_fuel_share": share})
+        tuner = FullTuner(vehicle, drives, shipped.model_copy(update={"full": full}), dp)
+        print(f"start_fuel_share = {share}")
+        score = tuner.grid(
+            Candidate(s0, kp, ki)
+            for s0, kp, ki in itertools.product(FULL_COARSE_S0, FULL_COARSE_KP, FULL_COARSE_KI)
+        )
+        if score is not None:
+            found.append((score, tuner))
+    if not found:
         sys.exit("no coarse-grid point meets the constraints")
-    print(f"coarse grid: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
+    coarse, tuner = min(found, key=lambda f: f[0].excess_kg)
+    print(
+        f"coarse grid: start_fuel_share = {tuner.base.full.start_fuel_share} "
+        f"({time.perf_counter() - t0:.0f} s)"
+    )
     report(coarse, names)
     best = tuner.compass(coarse, FULL_COMPASS_MIN_S0_STEP)
     print(f"after the compass search: {len(tuner.scores)} points  ({time.perf_counter() - t0:.0f} s)")
@@ -486,9 +502,8 @@ def tune_rule_full(vehicle: Vehicle, drives: dict[str, Cycle], dp: DpFuelTable) 
     best: tuple[float, RuleFullSettings, float, list[float]] | None = None
     tried = 0
     for values in itertools.product(*FULL_RULE_GRID.values()):
-        update = dict(zip(keys, values, strict=True))
-        if update["electric_launch_speed_kph"] > update["engine_on_speed_kph"]:
-            continue
+        update: dict[str, Any] = dict(zip(keys, values, strict=True))
+        update["soc_low"], update["soc_high"] = update.pop("soc_band")
         full = base.full.model_copy(update=update)
         policy = RulePolicy(vehicle, base.model_copy(update={"full": full}))
         fuel, excess, necs = drive_score(vehicle, drives, dp, policy)

@@ -46,6 +46,7 @@ class AecmsPolicy(EcmsPolicy):
                 soc_feedback_gain=a.full.soc_feedback_gain,
                 reference_cycle=", ".join(a.full.tuning_drives),
                 engine_torque_points=a.full.engine_torque_points,
+                start_fuel_share=a.full.start_fuel_share,
             ),
         )
         super().__init__(vehicle, ecms)

@@ -19,12 +19,11 @@ engine off (the motor alone, if its torque and the battery allow) and the engine
 torque on a grid from max(0, Td - Tm_max) to min(Te_max, Td + T_gen) (u = Te/Td; u > 1 charges,
 load-point shifting), all within the plant's battery power bounds (``Plant.power_bounds_w``, the
 accessory load included). The same cost picks one; while the engine is off, every engine-on
-candidate also pays for the start: its fuel (``engine_start_fuel_g``) spread over the minimum
-on-time that a start commits the engine to (one step's share, dt / min_engine_on_s, the step's
-cost standing for each step of that run; all of it without a minimum on-time). Counting the
-whole start in one step would weigh it against one step's saving only: measured on UDDS, the
-engine then starts late, the battery runs down and the charge-sustaining s0 rises to about 5,
-twice the gap to the DP (docs/strategies.md, "Full operation"). The minimum on-time is the plant's
+candidate also pays for the start: ``start_fuel_share`` of its fuel (``engine_start_fuel_g``).
+All of it (1) weighs a start against one step's saving only, which starts the engine late; the
+minimum on-time's share (dt / min_engine_on_s, 0.2) treats the step's cost as standing for each
+step of the run a start commits the engine to, which starts it too often on stop-and-go drives;
+the share is a calibration (docs/strategies.md, "Full operation"). The minimum on-time is the plant's
 own rule: while ``Plant.may_stop`` forbids a stop (``Observation.engine_on_time_s``), engine off
 is no candidate, and in braking the engine is asked to stay on (declutched, idling); otherwise
 it is off in braking and at standstill. The full operation minimises on the component maps.
@@ -52,7 +51,7 @@ class FullCandidates:
     (``Plant._step_full``): engine off (the motor alone) and engine on at a grid of engine
     torques, each with its fuel and the battery's next SOC."""
 
-    def __init__(self, vehicle: Vehicle, engine_torque_points: int) -> None:
+    def __init__(self, vehicle: Vehicle, engine_torque_points: int, start_fuel_share: float = 1.0) -> None:
         self.vehicle = vehicle
         self.plant = Plant(vehicle)
         op = vehicle.params.operation
@@ -60,8 +59,8 @@ class FullCandidates:
         self.start_fuel_g = float(op.engine_start_fuel_g)
         self._unit = np.linspace(0.0, 1.0, engine_torque_points)
         self._dt = float(vehicle.sample_time_s)
-        self.start_share = min(1.0, self._dt / op.min_engine_on_s) if op.min_engine_on_s > 0 else 1.0
-        """The share of a start's fuel one step's decision pays: dt over the minimum on-time."""
+        self.start_share = float(start_fuel_share)
+        """The share of a start's fuel an engine-on candidate pays while the engine is off."""
 
     def may_stop(self, obs: Observation) -> bool:
         """Whether the engine may be off in this step (the plant's minimum on-time)."""
@@ -124,7 +123,8 @@ class EcmsPolicy(Policy):
                     f"{self.name}: full-hybrid operation minimises on the component maps only "
                     f"(model = 'maps', not {self.settings.model!r})"
                 )
-            self._full = FullCandidates(vehicle, self.settings.full.engine_torque_points)
+            f = self.settings.full
+            self._full = FullCandidates(vehicle, f.engine_torque_points, f.start_fuel_share)
 
     def equivalence_factor(self, soc: float) -> float:
         """s at this SOC: s0 + kp (SOC_ref - SOC), ``[ecms.full]``'s in full operation."""

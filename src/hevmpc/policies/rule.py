@@ -20,13 +20,16 @@ Thresholds live in ``default_strategies.toml``.
 In full-hybrid operation (``operation.mode = "full"``, ``[rule.full]``) the rule is a parallel
 assist of ADVISOR's kind (its ``PTC_PAR``), for positive demand while moving:
 
-1. Engine off (the motor alone) while SOC is above ``soc_low``, if the motor and the battery can,
+1. Engine off (the motor alone) while SOC is above ``soc_low`` and the motor and the battery can,
    below ``electric_launch_speed_kph`` (electric launch) or, below ``engine_on_speed_kph``, when the
-   demand is below ``engine_off_torque_fraction`` of the engine's full-load torque.
-2. Otherwise engine on at Te = max(Td, f Te_max) + Tc, f = ``min_torque_fraction`` and
-   Tc = ``charge_torque_nm`` x (soc_high - SOC) / (soc_high - soc_low) clamped to [0, 1] (both
-   vanish at and above ``soc_high``): the charge torque grows as SOC falls; the motor supplies the
-   demand above the engine's full load. Te is kept within the plant's admissible range (the
+   demand is below ``engine_off_torque_fraction`` of the engine's full-load torque or SOC is at
+   or above ``soc_high`` (ADVISOR's launch speed that rises with SOC).
+2. Otherwise engine on at Te = Td + Tc, and at least f Te_max + Tc while charging
+   (f = ``min_torque_fraction``): the charge torque Tc = ``charge_torque_nm`` x (m - SOC) / h
+   clamped to [-1, 1] x ``charge_torque_nm`` (m, h the middle and half width of
+   [soc_low, soc_high]) grows as SOC falls and turns into motor assist above the middle (ADVISOR's
+   ``cs_charge_trq``); the motor supplies the demand above the engine's full load. Te is kept
+   within the plant's admissible range (the
    motor's generating limit and the battery's power bounds, ``FullCandidates``): the nearest
    admissible torque.
 3. While ``Plant.may_stop`` forbids a stop (the minimum on-time), the engine stays on, in braking
@@ -129,13 +132,18 @@ class RulePolicy(Policy):
             return c.braking(obs)
         f = self.settings.full
         if obs.soc > f.soc_low and obs.speed_mps < self._engine_on_mps:
-            electric = obs.speed_mps < self._launch_mps or (
-                td < f.engine_off_torque_fraction * obs.engine_max_torque_nm
+            electric = (
+                obs.speed_mps < self._launch_mps
+                or obs.soc >= f.soc_high
+                or td < f.engine_off_torque_fraction * obs.engine_max_torque_nm
             )
             if electric and c.engine_off(obs)[0]:
                 return _ENGINE_OFF
-        share = min(max((f.soc_high - obs.soc) / (f.soc_high - f.soc_low), 0.0), 1.0)
-        target = td
+        # ADVISOR's charge torque: in proportion to the SOC's distance below the band's middle,
+        # full at soc_low, a discharge (motor assist) of as much at soc_high
+        half_band = 0.5 * (f.soc_high - f.soc_low)
+        share = min(max((f.soc_low + half_band - obs.soc) / half_band, -1.0), 1.0)
+        target = td + f.charge_torque_nm * share
         if share > 0.0:
             target = max(td, f.min_torque_fraction * obs.engine_max_torque_nm) + f.charge_torque_nm * share
         te, _, _, ok = c.engine_on(obs)

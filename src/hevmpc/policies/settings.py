@@ -32,6 +32,8 @@ EngineTorquePoints = Annotated[int, Field(ge=2)]
 """At least both ends of the engine-on torque range."""
 Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNegative = Annotated[float, Field(ge=0.0)]
+StartFuelShare = Annotated[float, Field(gt=0.0, le=1.0)]
+"""(0, 1]: some of a start's fuel is always counted, never more than all of it."""
 
 
 class RuleFullSettings(_Frozen):
@@ -47,15 +49,16 @@ class RuleFullSettings(_Frozen):
     """Between the two speeds, engine off below this fraction of the engine's full-load torque at
     the shaft speed (while SOC is above ``soc_low``)."""
     min_torque_fraction: Fraction
-    """Engine on: it gives at least this fraction of its full-load torque below ``soc_high`` (the
-    motor charges with the surplus)."""
+    """Engine on: it gives at least this fraction of its full-load torque (plus the charge torque)
+    while SOC is below the band's middle (the motor charges with the surplus)."""
     charge_torque_nm: NonNegative
-    """Engine on: the extra engine torque that charges the battery, full at ``soc_low``, falling
-    linearly to zero at ``soc_high``."""
+    """Engine on: the extra engine torque that charges the battery, full at ``soc_low``, zero at
+    the middle of [soc_low, soc_high] and as much motor assist at ``soc_high``."""
     soc_low: float
     """At or below this SOC the engine runs in traction (no electric drive) and charges fully."""
     soc_high: float
-    """At or above this SOC no charge torque and no minimum torque: the engine gives the demand."""
+    """At or above this SOC the charge torque is a full assist, and the engine is off below
+    ``engine_on_speed_kph`` whenever the motor can drive alone."""
 
     @model_validator(mode="after")
     def _check(self) -> RuleFullSettings:
@@ -95,6 +98,8 @@ class EcmsFullSettings(_Frozen):
     """Cycle on which s0 was tuned to be charge-sustaining."""
     engine_torque_points: EngineTorquePoints
     """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
+    start_fuel_share: StartFuelShare
+    """Share of a start's fuel that an engine-on candidate pays while the engine is off."""
 
 
 class EcmsSettings(_Frozen):
@@ -152,6 +157,8 @@ class AecmsFullSettings(_PiLaw):
 
     engine_torque_points: EngineTorquePoints
     """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
+    start_fuel_share: StartFuelShare
+    """Share of a start's fuel that an engine-on candidate pays while the engine is off."""
 
 
 class AecmsSettings(_PiLaw):
