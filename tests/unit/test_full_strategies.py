@@ -79,20 +79,7 @@ def test_the_observation_carries_the_plants_engine_time(full, urban):
     assert np.allclose(seen, expected)
 
 
-@pytest.mark.parametrize(
-    "strategy",
-    [
-        "ecms",
-        pytest.param(
-            "aecms",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known: [aecms.full], tuned on the route drives, ends UDDS at NEC -2.8 % "
-                "(docs/strategies.md, 'Full operation')",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("strategy", ["ecms", "aecms"])
 def test_ecms_is_charge_sustaining_on_udds(full, udds, strategy):
     s = simulate(udds, make_policy(strategy, full), soc0=0.6).summary()
     assert s["charge_sustaining"], s["nec_pct"]

@@ -55,6 +55,7 @@ class AecmsPolicy(EcmsPolicy):
 
     def reset(self) -> None:
         """Zero the integral of the SOC error for a new drive."""
+        super().reset()
         self._integral_soc_s = 0.0
 
     @property
