@@ -7,7 +7,9 @@ seconds, where a rule run takes a tenth of a second). This script takes the ship
 reference (a DP job's own reference is the DP again), and by default the variants of the paper's
 operation (``--mode all``: every variant; the full operation's DP is several times slower), runs
 them into temporary folders with 1 and with 2 workers, checks that both give the same rows
-(timing columns aside) and prints the wall times and the speed-up.
+(timing columns aside) and prints the wall times, the speed-up and the sum of the jobs' own times
+(on a machine shared with other work a job takes longer with more workers: the sum tells a
+busy machine from overhead of the sweep's).
 
     .venv/bin/python benchmarks/bench_sweep.py [--mode paper|full|all] [--workers 1 2]
 """
@@ -57,7 +59,12 @@ def main() -> None:
             start = time.perf_counter()
             frames[k] = run_sweep(jobs, Path(tmp) / f"w{k}", workers=k)
             seconds[k] = time.perf_counter() - start
-            print(f"  {k} worker(s): {seconds[k]:7.1f} s  ({n_jobs / seconds[k] * 60:.1f} jobs/min)")
+            busy = float(frames[k]["job_s"].sum())
+            # busy / wall is how many jobs ran at once: below k, the machine gave fewer cores
+            print(
+                f"  {k} worker(s): {seconds[k]:7.1f} s  ({n_jobs / seconds[k] * 60:.1f} jobs/min; "
+                f"jobs' own times {busy:.1f} s, {busy / seconds[k]:.2f} at once)"
+            )
     first = args.workers[0]
     for k in args.workers[1:]:
         a, b = frames[first], frames[k]
