@@ -164,3 +164,20 @@ def test_scale_groups_and_missing_dask(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)
     with pytest.raises(InputError, match=r"hevmpc\[cluster\]"):
         require_distributed()
+
+
+def test_shipped_example_is_valid():
+    from pathlib import Path
+
+    import hevmpc.sweep
+
+    example = Path(hevmpc.sweep.__file__).parent / "examples" / "battery_motor.toml"
+    sweep = load_sweep(example)
+    assert len(sweep.variants) == 30 and [c.name for c in sweep.cycles] == ["udds", "route-trained-01"]
+    assert sweep.parameters == ["operation.mode", "battery.capacity_as", "scale.motor_torque"]
+    assert sweep.base_columns == {
+        "operation.mode": "paper",
+        "battery.capacity_as": 25326.0,
+        "scale.motor_torque": 1.0,
+    }
+    assert {v.vehicle.params.operation.mode for v in sweep.variants} == {"paper", "full"}
