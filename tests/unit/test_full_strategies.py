@@ -115,3 +115,15 @@ def test_the_paper_operation_is_unchanged(vehicle, strategy, cycle_name):
     stored, _ = load(strategy, cycle_name)
     fresh, _ = run(strategy, cycle_name, vehicle)
     assert not beyond(TOLERANCES[strategy], differences(fresh, stored))
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_no_state_across_reset(full, urban, udds, strategy):
+    """The braking idle and the A-ECMS integral are per drive: a policy that drove UDDS first
+    decides the urban cycle as a fresh one."""
+    fresh = simulate(urban, make_policy(strategy, full))
+    used = make_policy(strategy, full)
+    simulate(udds, used)
+    again = simulate(urban, used)
+    for column in ("u_request", "engine_on", "soc"):
+        assert np.array_equal(fresh[column], again[column])
