@@ -198,15 +198,17 @@ def simulate(
             )
     if horizon < 1:
         raise InputError(f"--horizon {horizon}: must be at least 1")
+    veh = resolve_vehicle(vehicle)
     calibration = None
     if strategies_config is not None or ecms_factor is not None:
         from hevmpc.policies.settings import default_settings, load_settings
 
         calibration = load_settings(strategies_config) if strategies_config else default_settings()
         if ecms_factor is not None:
-            change = {strategy: {"equivalence_factor": ecms_factor}}
+            factor = {"equivalence_factor": ecms_factor}
+            # a vehicle in full operation reads the strategy's [STRATEGY.full] table
+            change = {strategy: {"full": factor} if veh.params.operation.mode == "full" else factor}
             calibration = calibration.with_changes(change, "--ecms-factor")
-    veh = resolve_vehicle(vehicle)
     drive = resolve_cycle(cycle, sample_time_s=veh.sample_time_s)
     options: dict[str, object] = {}
     if policy is not None:

@@ -59,6 +59,17 @@ def test_ecms_factor_sets_s0(tmp_path, capsys, cycle_file, strategy):
     assert summary["policy"]["soc_feedback_gain"] == default.soc_feedback_gain  # the rest as shipped
 
 
+@pytest.mark.parametrize("strategy", ["ecms", "aecms"])
+def test_ecms_factor_of_a_full_vehicle_sets_its_full_table(tmp_path, capsys, cycle_file, strategy):
+    """In full operation the strategy reads [STRATEGY.full]: the factor goes there."""
+    code, err, summary = simulate(
+        tmp_path, capsys, cycle_file, strategy, "--vehicle", "full", "--ecms-factor", "3.25"
+    )
+    assert code == 0, err
+    assert summary["policy"]["full"]["equivalence_factor"] == 3.25
+    assert summary["policy"]["equivalence_factor"] == getattr(default_settings(), strategy).equivalence_factor
+
+
 def test_ecms_factor_changes_the_run(tmp_path, capsys, cycle_file):
     fuel = []
     for s0 in ("1.0", "6.0"):

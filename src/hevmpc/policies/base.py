@@ -4,7 +4,8 @@ A policy is built once for a vehicle, ``reset`` before each drive (it may carry 
 drive, never across a reset) and asked ``decide(obs)`` once per step by the one simulator in
 ``hevmpc.sim``; it declares the preview it needs (``preview_steps``), which the simulator reads.
 The observation carries the battery SOC, the step's speed, acceleration, demanded shaft torque
-and shaft speed, and a perfect preview of the next N steps (the paper's assumption), padded with
+and shaft speed, and a preview of the next N steps (the cycle's true steps, the paper's
+assumption, or a forecast: ``hevmpc.preview``), padded with
 standstill after the end of the cycle.
 """
 
@@ -63,7 +64,7 @@ class Observation:
     motor_max_torque_nm: float
     moving: bool
     preview: Preview
-    """Perfect preview of steps k .. k+N-1 (element 0 is this step)."""
+    """Preview of steps k .. k+N-1 (element 0 is this step): the true steps, or a forecast."""
     engine_on_time_s: float = 0.0
     """How long the engine has run without a stop before this step, s (0: it is off); what the
     plant's minimum on-time reads (``Plant.may_stop``). In ``paper`` operation the engine counts
