@@ -27,3 +27,17 @@ def urban_cycle(duration_s: int = 300, peak_mps: float = 14.0, name: str = "urba
 @pytest.fixture(scope="session")
 def urban() -> Cycle:
     return urban_cycle()
+
+
+@pytest.fixture(autouse=True)
+def _sigint_not_left_ignored(request):
+    """Every test starts with Ctrl-C handled as Python does, and a test that leaves SIGINT ignored
+    (a library's worker code run in this process) fails: later tests, and every process they
+    start, would inherit the ignored signal."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    left = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    assert left is not signal.SIG_IGN, f"{request.node.nodeid} left SIGINT ignored"
