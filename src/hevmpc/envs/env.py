@@ -26,9 +26,8 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from importlib import resources
-from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +38,8 @@ from gymnasium import spaces
 from hevmpc.cycles.cycle import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Cycle
 from hevmpc.errors import InputError
 from hevmpc.preview import PERFECT, Forecaster, forecast_preview, make_forecaster
-from hevmpc.sim.simulator import DEFAULT_HORIZON, preview_windows
-from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
+from hevmpc.sim.simulator import DEFAULT_HORIZON, preview_windows, trace_columns
+from hevmpc.sim.trajectory import Trajectory
 from hevmpc.vehicle.plant import Plant, PreparedDrive, StepResult
 from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
 
@@ -59,8 +58,6 @@ TERMINAL_PRICE_FACTOR = 1.0
 """Default terminal price of a net drain, as a multiple of the step price: a net drain then costs
 twice the default equivalence factor (584 g per unit SOC), above every drive's DP costate in
 ``dp/default_lambda.json`` (284-321 g), so no drive's optimum profits from ending emptier."""
-_RESULT_NAMES = tuple(f.name for f in fields(StepResult))
-_RESULT_FIELDS = attrgetter(*_RESULT_NAMES)
 """A step's results as one tuple (bools as 0/1): the trace is built as one array."""
 
 
@@ -297,44 +294,8 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("HevEnergyEnv.trajectory: no step in this episode yet")
         cycle, demand = self._drive.cycle, self._drive.demand
         rows = self._rows
-        n = len(rows)
-        values = np.array([_RESULT_FIELDS(r[2]) for r in rows], dtype=float).reshape(n, len(_RESULT_NAMES))
-
-        def field(name: str) -> np.ndarray:
-            return values[:, _RESULT_NAMES.index(name)].copy()
-
-        def flag(name: str) -> np.ndarray:
-            return values[:, _RESULT_NAMES.index(name)] != 0.0
-
-        columns: dict[str, np.ndarray] = {
-            "time_s": cycle.time_s[:n],
-            "speed_mps": demand.speed_mps[:n],
-            "accel_mps2": demand.accel_mps2[:n],
-            "grade_pct": demand.grade_pct[:n],
-            "gear": demand.gear[:n].astype(float),
-            "demand_torque_nm": demand.demand_torque_nm[:n],
-            "u_request": np.fromiter((r[1] for r in rows), dtype=float, count=n),
-            "u": field("u"),
-            "engine_torque_nm": field("engine_torque_nm"),
-            "engine_speed_radps": field("engine_speed_radps"),
-            "motor_torque_nm": field("motor_torque_nm"),
-            "motor_speed_radps": field("motor_speed_radps"),
-            "brake_torque_nm": field("brake_torque_nm"),
-            "fuel_rate_gps": field("fuel_rate_gps"),
-            "battery_power_w": field("battery_power_w"),
-            "battery_voc_v": field("battery_voc_v"),
-            "battery_r_ohm": field("battery_r_ohm"),
-            "soc": np.fromiter((r[0] for r in rows), dtype=float, count=n),
-            "soc_next": field("soc_next"),
-            "compute_us": np.zeros(n),
-            "fallback": np.zeros(n, dtype=bool),
-            "override": flag("overridden"),
-            "shortfall_nm": field("shortfall_nm"),
-            "violation": flag("violation"),
-            "engine_on": flag("engine_on"),
-            "engine_start": flag("engine_started"),
-        }
-        assert tuple(columns) == TRACE_COLUMNS
+        # the simulator's rows: no decision time, no fallback (the environment sees neither)
+        columns = trace_columns(cycle, demand, [(soc, u, 0.0, False, result) for soc, u, result in rows])
         return Trajectory(
             strategy=ENV_STRATEGY,
             cycle=cycle.name,

@@ -116,7 +116,7 @@ def simulate(
         soc = r.soc_next
         engine_on_time_s = engine_on_time_s + dt_s if r.engine_on else 0.0
 
-    columns = _columns(cycle, demand, rows)
+    columns = trace_columns(cycle, demand, rows)
     return Trajectory(
         strategy=policy.name,
         cycle=cycle.name,
@@ -130,7 +130,10 @@ def simulate(
     )
 
 
-def _columns(cycle: Cycle, demand: DriveDemand, rows: list[tuple]) -> dict[str, np.ndarray]:
+def trace_columns(cycle: Cycle, demand: DriveDemand, rows: list[tuple]) -> dict[str, np.ndarray]:
+    """The trace's columns (``TRACE_COLUMNS``) of the first ``len(rows)`` steps of a drive, from
+    rows (SOC at the step's start, requested split, decision time us, fallback, the plant's
+    ``StepResult``): the one place a closed loop's steps become a ``Trajectory``'s columns."""
     n = len(rows)
     results = [r[4] for r in rows]
 
@@ -139,11 +142,11 @@ def _columns(cycle: Cycle, demand: DriveDemand, rows: list[tuple]) -> dict[str, 
 
     columns: dict[str, np.ndarray] = {
         "time_s": cycle.time_s[:n],
-        "speed_mps": demand.speed_mps,
-        "accel_mps2": demand.accel_mps2,
-        "grade_pct": demand.grade_pct,
-        "gear": demand.gear.astype(float),
-        "demand_torque_nm": demand.demand_torque_nm,
+        "speed_mps": demand.speed_mps[:n],
+        "accel_mps2": demand.accel_mps2[:n],
+        "grade_pct": demand.grade_pct[:n],
+        "gear": demand.gear[:n].astype(float),
+        "demand_torque_nm": demand.demand_torque_nm[:n],
         "u_request": np.fromiter((r[1] for r in rows), dtype=float, count=n),
         "u": field("u"),
         "engine_torque_nm": field("engine_torque_nm"),
