@@ -16,6 +16,8 @@ from hevmpc.data.collect import CollectionConfig, collect, plan_episodes
 from hevmpc.errors import InputError
 from hevmpc.learn.dataset import load_dataset
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 HORIZON = 5
 
 

@@ -18,6 +18,8 @@ from tests.conftest import urban_cycle
 
 from hevmpc.interrupts import Interrupted, signals_deferred, stop_on_signals
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 HEVMPC = (sys.executable, "-m", "hevmpc")
 STOP_WITHIN_S = 3.0
 """Wall time from the signal to the exit (a second when the machine is idle; slack for CI)."""

@@ -28,6 +28,8 @@ from hevmpc.policies.nmpc_settings import default_nmpc_settings
 from hevmpc.sim.simulator import preview_windows
 from hevmpc.vehicle.plant import Plant
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 HORIZON = 10
 STEPS = 90
 needs_arm = pytest.mark.skipif(

@@ -15,6 +15,8 @@ from hevmpc.pil.c_harness import FAULT_VARIABLE
 from hevmpc.pil.cli import pil_command
 from hevmpc.pil.run import truncate
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 TARGETS = [
     pytest.param("host", marks=pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")),
     pytest.param(

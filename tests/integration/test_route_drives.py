@@ -35,6 +35,8 @@ from hevmpc.cycles.route.network import build_network
 from hevmpc.cycles.route.variation import SCENARIOS, draw_settings
 from hevmpc.errors import InputError
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 TEST_ROUTE = """
 name = "test-1.5km"
 description = "three signals in 1.5 km"

@@ -22,6 +22,8 @@ from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.policies.nmpc_problem import StageData
 from hevmpc.sim.simulator import preview_windows
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 HEVMPC = (sys.executable, "-m", "hevmpc")
 STOP_WITHIN_S = 1.0
 """From the signal to the exit (0.1 s when idle); the pool used to let its running drives finish

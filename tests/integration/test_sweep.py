@@ -18,6 +18,8 @@ from hevmpc.errors import InputError
 from hevmpc.sweep import load_sweep, run_sweep, timing_columns
 from hevmpc.sweep.run import require_distributed
 
+pytestmark = pytest.mark.slow  # subprocesses, SUMO, QEMU or a cluster: outside make test-fast
+
 CAPACITIES = [12663.0, 25326.0]
 
 
