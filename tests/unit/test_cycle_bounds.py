@@ -154,3 +154,15 @@ def test_cli_refuses_with_one_error_line_and_writes_nothing(tmp_path, capsys, te
     assert len(lines) == 1 and lines[0].startswith("error: ")
     assert re.search(match, lines[0]), lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.csv"]
+
+
+def test_a_file_shorter_than_one_sample_time_is_named(tmp_path):
+    """Found by the random-input property test: the message named the cycle, not its file."""
+    from hevmpc.cycles.cycle import Cycle
+    from hevmpc.errors import InputError
+
+    path = tmp_path / "short.csv"
+    path.write_text("time_s,speed_mps\n0,0\n1,0\n2,0\n")
+    with pytest.raises(InputError, match=r"short\.csv: shorter than one sample time \(10\.0 s\)") as err:
+        Cycle.from_csv(path, sample_time_s=10.0)
+    assert str(err.value).startswith(str(path))

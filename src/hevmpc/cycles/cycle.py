@@ -116,9 +116,10 @@ class Cycle:
         g = np.zeros_like(v) if grade_pct is None else np.asarray(grade_pct, dtype=float)
         rows = np.arange(len(t)) + 2  # file rows: header is row 1
         _check_trace(name, t, v, g, rows, "speed_mps")
+        where = source or name  # a file's errors name the file
         if not (math.isfinite(sample_time_s) and sample_time_s >= MIN_SAMPLE_TIME_S):
             raise InputError(
-                f"{name}: sample time must be at least {MIN_SAMPLE_TIME_S:g} s, got {sample_time_s}"
+                f"{where}: sample time must be at least {MIN_SAMPLE_TIME_S:g} s, got {sample_time_s}"
             )
         t_rel = t - t[0]
         n = math.floor(t_rel[-1] / sample_time_s + 1e-9) + 1
@@ -128,7 +129,7 @@ class Cycle:
         else:
             v_u, g_u = np.interp(grid, t_rel, v), np.interp(grid, t_rel, g)
         if n < 2:
-            raise InputError(f"{name}: shorter than one sample time ({sample_time_s} s)")
+            raise InputError(f"{where}: shorter than one sample time ({sample_time_s} s)")
         v_u[np.abs(v_u) < 1e-12] = 0.0
         v_u.setflags(write=False)
         g_u.setflags(write=False)
