@@ -82,6 +82,7 @@ class FullTables:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the cycle."""
         return len(self.kind)
 
 
@@ -171,17 +172,21 @@ class FullDpResult:
 
     @property
     def fuel_kg(self) -> float:
+        """Fuel of the optimum over the cycle, kg (engine starts included)."""
         return float(np.sum(self.fuel_g)) / G_PER_KG
 
     @property
     def soc_final(self) -> float:
+        """SOC at the end of the cycle."""
         return float(self.soc[-1])
 
     @property
     def engine_starts(self) -> int:
+        """Engine starts of the optimum."""
         return int(np.sum(self.engine_start))
 
     def summary(self) -> dict[str, Any]:
+        """The DP's own figures, as keys for ``summary.json``."""
         s = self.settings
         return {
             "dp_operation": "full",
@@ -238,10 +243,12 @@ class FullDpProblem:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the cycle."""
         return self.tables.n_steps
 
     @property
     def engine_states(self) -> int:
+        """Number of engine states: off, and on for 1 .. N steps."""
         return self.top + 1
 
     def next_state(self, state: int, on: bool) -> int:
@@ -249,6 +256,7 @@ class FullDpProblem:
         return min(state + 1, self.top) if on else OFF
 
     def may_stop(self, state: int) -> bool:
+        """Whether the engine may be off after ``state``: it is off or has run its minimum on-time."""
         return state == OFF or state >= self.min_on_steps
 
     # -- interpolation and the battery ---------------------------------------------------------
@@ -300,6 +308,7 @@ class FullDpProblem:
         return np.maximum(self.tables.power_off_w[k], p_lo)
 
     def terminal_cost_g(self, soc: FloatArray, soc_target: float) -> FloatArray:
+        """Final-condition cost at each SOC, g (``INFEASIBLE_G`` below the target when hard)."""
         soc = np.asarray(soc, dtype=float)
         below = soc < soc_target - SOC_BOUND_TOLERANCE
         if self.settings.final_soc_method == "hard":
@@ -314,6 +323,7 @@ class FullDpProblem:
     # -- the backward pass ----------------------------------------------------------------------
 
     def backward(self, soc_target: float) -> FloatArray:
+        """Cost-to-go in g by step, engine state and grid SOC, (n + 1, engine states, soc_points)."""
         n, m, top = self.n_steps, self.settings.soc_points, self.top
         j = np.empty((n + 1, top + 1, m))
         j[n] = self.terminal_cost_g(self.soc_grid, soc_target)[None, :]
@@ -414,6 +424,7 @@ class FullDpProblem:
         return float(soc_next[0]), fuel
 
     def solve(self, soc0: float | None = None, *, soc_target: float | None = None) -> FullDpResult:
+        """The optimum from ``soc0`` (default SOC_ref) to ``soc_target`` (default ``soc0``)."""
         b = self.battery
         soc0 = self.vehicle.params.battery.soc_reference if soc0 is None else float(soc0)
         target = soc0 if soc_target is None else float(soc_target)
@@ -505,9 +516,11 @@ class FullDpPolicy(Policy):
         self._state = OFF
 
     def reset(self) -> None:
+        """Start the drive with the engine off."""
         self._state = OFF
 
     def decide(self, obs: Observation) -> Decision:
+        """The DP's split and engine state for this step, at the actual SOC."""
         k = obs.step
         p = self.problem
         if k >= len(self._td) or not math.isclose(
@@ -527,6 +540,7 @@ class FullDpPolicy(Policy):
         return Decision(u, fallback=fallback, engine_on=choice.on)
 
     def describe(self) -> dict[str, object]:
+        """Settings that identify this policy in a summary."""
         s = self.problem.settings
         return {
             "name": self.name,

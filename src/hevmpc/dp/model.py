@@ -90,6 +90,7 @@ class BatteryModel:
 
     @classmethod
     def of(cls, vehicle: Vehicle, model: DpModel) -> BatteryModel:
+        """The battery of ``vehicle`` as ``model`` steps it (``plant``: tables, ``control``: polynomials)."""
         b = vehicle.battery
         cm = vehicle.control_model if model == "control" else None
         return cls(
@@ -109,6 +110,7 @@ class BatteryModel:
         )
 
     def at(self, soc: FloatArray) -> BatteryState:
+        """Vc and both resistances at ``soc`` (any shape)."""
         soc = np.asarray(soc, dtype=float)
         if soc.size == 1:
             return self._at_one(float(soc.reshape(-1)[0]), soc.shape)
@@ -194,10 +196,12 @@ class StepTables:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the cycle."""
         return len(self.kind)
 
 
 def build_tables(vehicle: Vehicle, cycle: Cycle, model: DpModel, split_points: int) -> StepTables:
+    """The per-step tables of ``vehicle`` on ``cycle``, ``split_points`` splits per step."""
     d = vehicle.demand(cycle)
     td = d.demand_torque_nm
     traction = d.moving & (td > 0)

@@ -189,14 +189,17 @@ class DpResult:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the cycle."""
         return len(self.u)
 
     @property
     def fuel_kg(self) -> float:
+        """Fuel of the optimum over the cycle, kg."""
         return float(np.sum(self.fuel_g)) / G_PER_KG
 
     @property
     def soc_final(self) -> float:
+        """SOC at the end of the cycle."""
         return float(self.soc[-1])
 
     def summary(self) -> dict[str, Any]:
@@ -262,11 +265,13 @@ class DpProblem:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the cycle."""
         return self.tables.n_steps
 
     def interpolant(
         self, cost_to_go_row: FloatArray, boundary_soc: float, boundary_cost: float
     ) -> _Interpolant:
+        """A cost-to-go row with its boundary point (b, J_b), ready to interpolate at any SOC."""
         return _Interpolant.of(
             cost_to_go_row, self.battery.soc_lower, self._inv_step, boundary_soc, boundary_cost
         )
@@ -285,6 +290,7 @@ class DpProblem:
         return cost
 
     def terminal_boundary(self, soc_target: float) -> float:
+        """Lowest feasible final SOC: ``soc_target`` when the final condition is hard, else soc_lower."""
         return soc_target if self.settings.final_soc_method == "hard" else self.battery.soc_lower
 
     # -- one step ------------------------------------------------------------------------------
@@ -508,6 +514,7 @@ class DpProblem:
     def forward(
         self, soc0: float, cost_to_go: FloatArray, boundary: FloatArray, boundary_cost: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int]:
+        """The optimum from ``soc0``: SOC (n + 1), split, fuel g, battery power W, infeasible steps."""
         n = self.n_steps
         soc = np.empty(n + 1)
         u = np.zeros(n)

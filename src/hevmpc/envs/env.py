@@ -241,6 +241,7 @@ class HevEnergyEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._observation(0), {"cycle": self._drive.cycle.name, "soc": soc}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply ``action`` for one step: observation, reward, terminated, truncated, info."""
         d = self._drive
         if d is None:
             raise RuntimeError("HevEnergyEnv.step before reset")

@@ -48,11 +48,14 @@ class Preview:
 
     @property
     def horizon(self) -> int:
+        """N: the steps in the preview."""
         return int(self._windows["accel_mps2"].shape[1])
 
 
 @dataclass(frozen=True, slots=True)
 class Observation:
+    """What a policy sees at step k: the state, the step's demand and limits, and the preview."""
+
     step: int
     soc: float
     speed_mps: float

@@ -81,6 +81,7 @@ class FullCandidates:
         return self.start_fuel_g / float(self.vehicle.engine.fuel_rate(0.0, idle))
 
     def soc_next(self, soc: float, power_w: np.ndarray) -> np.ndarray:
+        """SOC after one step from ``soc`` at each battery power ``power_w`` (W)."""
         b = self.vehicle.battery
         s = np.full_like(power_w, soc)
         return eq.soc_next(s, float(b.voc(soc)), b.resistance(s, power_w), power_w, b.capacity_as, self._dt)

@@ -27,6 +27,8 @@ class _Frozen(BaseModel):
 
 
 class SocBoundSettings(_Frozen):
+    """How the predicted SOC is kept above the lower bound."""
+
     mode: Literal["soft", "hard"]
     """How the predicted SOC is kept above soc_lower + ``lower_backoff``: ``soft``, by a
     quadratic penalty below it (and a hard floor ``max_violation`` further down); ``hard``, as a
@@ -44,6 +46,8 @@ class SocBoundSettings(_Frozen):
 
 
 class SmoothModelSettings(_Frozen):
+    """Settings of the ``smooth`` prediction model."""
+
     smoothing: float = Field(gt=0, lt=0.5)
     """Fraction of each map cell over which the B-spline rounds the plant's bilinear kinks
     (CasADi's ``smooth_linear_frac``): more is smoother for the solver, further from the plant."""
@@ -52,6 +56,8 @@ class SmoothModelSettings(_Frozen):
 
 
 class IpoptSettings(_Frozen):
+    """IPOPT's options."""
+
     tolerance: float = Field(gt=0)
     """IPOPT ``tol``: convergence tolerance on the scaled NLP error."""
     max_iterations: int = Field(ge=1)
@@ -64,6 +70,8 @@ class IpoptSettings(_Frozen):
 
 
 class FatropSettings(_Frozen):
+    """fatrop's options."""
+
     tolerance: float = Field(gt=0)
     """fatrop ``tolerance``: convergence tolerance on the scaled NLP error."""
     max_iterations: int = Field(ge=1)
@@ -97,6 +105,8 @@ class SqpSettings(_Frozen):
 
 
 class NmpcSettings(_Frozen):
+    """The NMPC's settings (``default_nmpc.toml``)."""
+
     horizon: int = Field(ge=1)
     """Default prediction horizon N (steps); the preview must be as long."""
     model: ModelName
@@ -134,9 +144,11 @@ def _load(text: str, source: str) -> NmpcSettings:
 
 @functools.cache
 def default_nmpc_settings() -> NmpcSettings:
+    """The packaged NMPC settings (``default_nmpc.toml``), read once."""
     text = resources.files("hevmpc.policies").joinpath("default_nmpc.toml").read_text()
     return _load(text, "default_nmpc.toml")
 
 
 def load_nmpc_settings(path: str | Path) -> NmpcSettings:
+    """NMPC settings from the TOML file at ``path``."""
     return _load(read_settings_text(path, "NMPC settings"), str(path))

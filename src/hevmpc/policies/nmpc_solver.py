@@ -85,6 +85,7 @@ class NmpcSolution:
 
     @property
     def accepted(self) -> bool:
+        """Whether the answer was accepted (status ``ok``)."""
         return self.status == ACCEPTED
 
 
@@ -116,14 +117,17 @@ class NmpcCodegen:
 
     @property
     def functions(self) -> tuple[ca.Function, ...]:
+        """The CasADi functions to generate: the solver, the rollout and the seed if any."""
         return (self.solver, self.rollout) + ((self.seed,) if self.seed is not None else ())
 
     @property
     def nx(self) -> int:
+        """Length of the decision vector."""
         return int(self.solver.sparsity_in("x0").numel())
 
     @property
     def ng(self) -> int:
+        """Number of constraints."""
         return int(self.solver.sparsity_in("lbg").numel())
 
     def generate(self, basename: str) -> dict[str, str]:

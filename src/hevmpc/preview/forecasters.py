@@ -113,6 +113,7 @@ class ConstantForecaster(Forecaster):
     kind = "constant"
 
     def future_accel(self, v_next: float, accel: float, steps: int, dt: float) -> list[float]:
+        """Zeros: the speed at the end of the current step held."""
         return [0.0] * steps
 
 
@@ -130,6 +131,7 @@ class DecayForecaster(Forecaster):
         self.route = provenance.get("route")  # type: ignore[assignment]
 
     def future_accel(self, v_next: float, accel: float, steps: int, dt: float) -> list[float]:
+        """The current acceleration times exp(-dt / tau) per step, m/s^2."""
         factor = math.exp(-dt / self.time_constant_s)
         out, a = [], accel
         for _ in range(steps):
@@ -138,6 +140,7 @@ class DecayForecaster(Forecaster):
         return out
 
     def describe(self) -> dict[str, object]:
+        """Settings that identify the forecaster in a summary."""
         return {"kind": self.kind, "time_constant_s": self.time_constant_s, **self.provenance}
 
 
@@ -153,23 +156,28 @@ class MarkovBins:
 
     @property
     def n_speed(self) -> int:
+        """Number of speed bins, standstill included."""
         return 1 + round(self.speed_max_mps / self.speed_width_mps)
 
     @property
     def n_accel(self) -> int:
+        """Number of acceleration bins (odd: one is centred on 0)."""
         return 1 + 2 * round(self.accel_max_mps2 / self.accel_width_mps2)
 
     @property
     def accel_centres(self) -> FloatArray:
+        """Centre of each acceleration bin, m/s^2."""
         half = (self.n_accel - 1) // 2
         return np.asarray((np.arange(self.n_accel) - half) * self.accel_width_mps2, dtype=np.float64)
 
     def speed_bin(self, v: float) -> int:
+        """Speed bin of ``v`` m/s (0: standstill)."""
         if v < STANDSTILL_MPS:
             return 0
         return min(1 + int(v / self.speed_width_mps), self.n_speed - 1)
 
     def accel_bin(self, a: float) -> int:
+        """Acceleration bin of ``a`` m/s^2 (beyond the ends: the end bin)."""
         half = (self.n_accel - 1) // 2
         return min(max(round(a / self.accel_width_mps2) + half, 0), self.n_accel - 1)
 
@@ -196,6 +204,7 @@ class MarkovChain:
 
     @property
     def transition(self) -> FloatArray:
+        """Transition probabilities (counts plus the prior), (n_speed, n_accel, n_accel)."""
         _, prior_bin = self._prior_bins()
         p = self.counts.astype(float)
         p[:, np.arange(self.bins.n_accel), prior_bin] += MARKOV_PRIOR_WEIGHT
@@ -203,6 +212,7 @@ class MarkovChain:
 
     @property
     def mean_next_accel(self) -> FloatArray:
+        """Expected next acceleration of each (speed bin, acceleration bin) state, m/s^2."""
         decayed, _ = self._prior_bins()
         n = self.counts.sum(axis=2)
         return (self.sum_next_accel + MARKOV_PRIOR_WEIGHT * decayed[None, :]) / (n + MARKOV_PRIOR_WEIGHT)
@@ -228,9 +238,11 @@ class MarkovForecaster(Forecaster):
         self.reset()
 
     def reset(self) -> None:
+        """Re-seed the sampling generator with ``seed``."""
         self._rng = np.random.default_rng(self.seed)
 
     def future_accel(self, v_next: float, accel: float, steps: int, dt: float) -> list[float]:
+        """The chain's expected (or sampled) accelerations of the next ``steps`` steps, m/s^2."""
         b = self._bins
         out: list[float] = []
         v, a = v_next, accel
@@ -247,6 +259,7 @@ class MarkovForecaster(Forecaster):
         return out
 
     def describe(self) -> dict[str, object]:
+        """Settings that identify the forecaster in a summary."""
         return {
             "kind": self.kind,
             "mode": "sampled" if self.sample else "expected",

@@ -80,6 +80,7 @@ class NeuralForecaster(Forecaster):
         self.route = provenance.get("route")
 
     def weights(self) -> dict[str, FloatArray]:
+        """The network's arrays by name: weights, biases and the input normalisation."""
         return {
             "w1": self.w1,
             "b1": self.b1,
@@ -90,6 +91,7 @@ class NeuralForecaster(Forecaster):
         }
 
     def future_accel(self, v_next: float, accel: float, steps: int, dt: float) -> list[float]:
+        """Not available: the network reads the speed history (use ``forecast``)."""
         raise NotImplementedError("the network reads the history: use forecast")
 
     def forecast(
@@ -99,6 +101,7 @@ class NeuralForecaster(Forecaster):
         dt: float,
         position_m: float | None = None,
     ) -> tuple[FloatArray, FloatArray]:
+        """As ``Forecaster.forecast``, from the network's speed rises (then 0 m/s^2 past its horizon)."""
         v_now = float(speed_samples_mps[-2])
         v_next = float(speed_samples_mps[-1])
         x = (
@@ -112,6 +115,7 @@ class NeuralForecaster(Forecaster):
         return integrate(v_now, v_next, accel, dt)
 
     def describe(self) -> dict[str, object]:
+        """Settings that identify the forecaster in a summary."""
         return {"kind": self.kind, **self.provenance}
 
 

@@ -112,6 +112,7 @@ def _shortest(x: float) -> str:
 
 
 def compute_stats_us(compute_us: NDArray[np.float64]) -> dict[str, float]:
+    """Min, mean, median, p99 and max of per-step compute times, us (all 0 when empty)."""
     if compute_us.size == 0:
         return {"min": 0.0, "mean": 0.0, "median": 0.0, "p99": 0.0, "max": 0.0}
     return {
@@ -145,6 +146,7 @@ class Trajectory:
 
     @property
     def steps(self) -> int:
+        """Steps in the trace."""
         return len(self.columns["time_s"])
 
     def __getitem__(self, name: str) -> NDArray[Any]:
@@ -152,17 +154,21 @@ class Trajectory:
 
     @property
     def soc_initial(self) -> float:
+        """SOC at the start of the run."""
         return float(self.columns["soc"][0])
 
     @property
     def soc_final(self) -> float:
+        """SOC at the end of the run."""
         return float(self.columns["soc_next"][-1])
 
     @property
     def fuel_kg(self) -> float:
+        """Fuel over the run, kg."""
         return float(np.sum(self.columns["fuel_rate_gps"]) * self.sample_time_s / 1000.0)
 
     def summary(self) -> dict[str, Any]:
+        """The run's figures, as keys for ``summary.json``."""
         p = self.vehicle.params
         fuel = self.fuel_kg
         soc_all = np.concatenate([self.columns["soc"], [self.soc_final]])
@@ -227,11 +233,13 @@ class Trajectory:
         }
 
     def to_dataframe(self):  # -> pandas.DataFrame
+        """The trace's columns as a pandas DataFrame."""
         import pandas as pd
 
         return pd.DataFrame({name: self.columns[name] for name in TRACE_COLUMNS})
 
     def save(self, out_dir: str | Path) -> None:
+        """Write ``trace.csv`` and ``summary.json`` into ``out_dir`` (created if missing)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         with open(out / "trace.csv", "w", newline="") as f:
@@ -244,6 +252,7 @@ class Trajectory:
 
     @classmethod
     def load(cls, out_dir: str | Path, vehicle: Vehicle | None = None) -> Trajectory:
+        """A run read back from ``save``'s files in ``out_dir`` (default vehicle if ``vehicle`` is None)."""
         out = Path(out_dir)
         summary = json.loads((out / "summary.json").read_text())
         with open(out / "trace.csv", newline="") as f:

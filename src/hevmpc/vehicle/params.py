@@ -143,6 +143,8 @@ class _Frozen(BaseModel):
 
 
 class Chassis(_Frozen):
+    """Mass, road-load and wheel parameters."""
+
     mass_kg: Positive
     """Test mass of the vehicle with driver."""
     rotating_mass_factor: AtLeastOne
@@ -156,6 +158,8 @@ class Chassis(_Frozen):
 
 
 class Driveline(_Frozen):
+    """Gear ratios, upshift speeds and efficiency between the shaft and the wheels."""
+
     overall_gear_ratios: Annotated[list[Positive], _at_least(1), AfterValidator(_decreasing)]
     """Gearbox times final drive ratio, gear 1 (the largest reduction) first."""
     upshift_speeds_kph: Annotated[list[NonNegative], AfterValidator(_increasing)]
@@ -171,6 +175,8 @@ class Driveline(_Frozen):
 
 
 class Engine(_Frozen):
+    """The engine's fuel map, full-load torque and fuel properties."""
+
     idle_speed_rpm: Positive
     map_speed_rpm: PositiveAxis
     map_torque_nm: PositiveAxis
@@ -226,6 +232,8 @@ class Engine(_Frozen):
 
 
 class Motor(_Frozen):
+    """The motor's efficiency map and torque limits."""
+
     map_speed_rpm: NonNegativeAxis
     map_torque_nm: FiniteAxis
     """Negative (generating) to positive (motoring), through 0."""
@@ -285,6 +293,8 @@ class Motor(_Frozen):
 
 
 class Battery(_Frozen):
+    """The pack's tables, capacity, power limit and SOC bounds."""
+
     soc_table: FractionAxis
     open_circuit_voltage_v: list[Positive]
     resistance_discharge_ohm: list[Positive]
@@ -339,6 +349,8 @@ class Battery(_Frozen):
 
 
 class ControlModelSettings(_Frozen):
+    """Degrees and SOC range of the control model's polynomial fits."""
+
     open_circuit_voltage_poly_degree: PolyDegree
     resistance_poly_degree: PolyDegree
     fit_soc_range: tuple[Fraction, Fraction]
@@ -359,6 +371,8 @@ class ControlModelSettings(_Frozen):
 
 
 class Economics(_Frozen):
+    """Prices and the efficiency of the SOC correction."""
+
     fuel_price_usd_per_kg: NonNegative
     electricity_price_usd_per_kwh: NonNegative
     soc_correction_efficiency: Efficiency
@@ -414,6 +428,8 @@ still match)."""
 
 
 class VehicleParams(_Frozen):
+    """All of one vehicle's parameters."""
+
     name: str
     description: str
     sample_time_s: SampleTime

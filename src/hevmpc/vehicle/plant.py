@@ -71,6 +71,8 @@ def interp1(x: float, xs: list[float], ys: list[float]) -> float:
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
+    """What one plant step applied and produced."""
+
     u: float
     """Applied split Te / Td (0 while braking or at standstill)."""
     engine_torque_nm: float
@@ -149,6 +151,7 @@ class Plant:
         self.min_on_s = float(op.min_engine_on_s)
 
     def prepare(self, demand: DriveDemand) -> PreparedDrive:
+        """The per-step lookups of ``demand`` for this vehicle."""
         return PreparedDrive(self.vehicle, demand)
 
     def power_bounds_w(self, soc: float) -> tuple[float, float]:
