@@ -181,7 +181,6 @@ def simulate(
     from hevmpc.policies import make_policy
     from hevmpc.sim.simulator import simulate as run
     from hevmpc.vehicle.registry import resolve_vehicle
-    from hevmpc.vehicle.vehicle import Vehicle
 
     check_output_dir(out, force=force)
     for flag, given, takers in (
@@ -220,14 +219,15 @@ def simulate(
     if strategy in {"nmpc", "dnn"}:
         # SPEC: --force accepts a lambda or policy made for another vehicle
         options["allow_other_vehicle"] = force
-    own_lambda = strategy == "nmpc" and lambda_file is None and not force
-    if own_lambda and veh.content_hash != Vehicle.default().content_hash:
-        from hevmpc.dp.study import vehicle_lambda
+    if strategy == "nmpc" and lambda_file is None and not force:
+        from hevmpc.dp.study import DERIVED_LAMBDA_ORIGIN, nmpc_lambda
 
         # a vehicle other than the default one needs its own lambda: derived (and cached)
-        options["equivalence_factor"] = vehicle_lambda(veh)
-        if not quiet:
-            typer.echo("nmpc: lambda derived for this vehicle (DP co-state, default route's trained drives)")
+        own, origin = nmpc_lambda(veh, None)
+        if origin == DERIVED_LAMBDA_ORIGIN:
+            options["equivalence_factor"] = own
+            if not quiet:
+                typer.echo(f"nmpc: lambda {origin}")
     if strategy in {"nmpc", "dnn"}:
         options["horizon"] = horizon
     if strategy == "dp":

@@ -317,20 +317,6 @@ def _open_partial(partial: Path, identity: dict[str, Any]) -> None:
         stale.unlink()
 
 
-def nmpc_lambda(vehicle: Vehicle, lambda_file: str | None) -> tuple[EquivalenceFactor, str]:
-    """The NMPC's lambda for a collection and where it came from: ``lambda_file`` (made for this
-    vehicle), else the packaged one for the default vehicle, else one derived for this vehicle."""
-    from hevmpc.policies.nmpc import load_equivalence_factor
-
-    if lambda_file is None and vehicle.content_hash != Vehicle.default().content_hash:
-        from hevmpc.dp.study import vehicle_lambda
-
-        return vehicle_lambda(
-            vehicle
-        ), "derived for this vehicle (DP co-state, default route's trained drives)"
-    return load_equivalence_factor(vehicle, lambda_file)
-
-
 @dataclass(frozen=True)
 class _Nmpc:
     """What every episode's NMPC is built from besides the configuration (sent to each worker)."""
@@ -402,6 +388,8 @@ def collect(
         raise InputError(f"{out}: output folder exists (use --force to replace it)")
     vehicle = vehicle or Vehicle.default()
     episodes = plan_episodes(drives, config, vehicle)
+    from hevmpc.dp.study import nmpc_lambda
+
     factor, lambda_origin = nmpc_lambda(vehicle, config.lambda_file)
     nmpc = _Nmpc(vehicle, factor)
     identity = {

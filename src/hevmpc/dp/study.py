@@ -238,3 +238,17 @@ def vehicle_lambda(vehicle: Vehicle) -> EquivalenceFactor:
     except OSError:
         pass  # a cache that cannot be written only costs time
     return factor
+
+
+DERIVED_LAMBDA_ORIGIN = "derived for this vehicle (DP co-state, default route's trained drives)"
+
+
+def nmpc_lambda(vehicle: Vehicle, lambda_file: str | Path | None) -> tuple[EquivalenceFactor, str]:
+    """The NMPC's lambda for ``vehicle`` and where it came from: ``lambda_file`` (made for this
+    vehicle), else the packaged one for the default vehicle, else one derived for this vehicle
+    (``vehicle_lambda``, ``DERIVED_LAMBDA_ORIGIN``)."""
+    from hevmpc.policies.nmpc import load_equivalence_factor
+
+    if lambda_file is None and vehicle.content_hash != Vehicle.default().content_hash:
+        return vehicle_lambda(vehicle), DERIVED_LAMBDA_ORIGIN
+    return load_equivalence_factor(vehicle, lambda_file)
