@@ -209,21 +209,8 @@ class Plant:
             if u_req != u or u_req < 0.0 or u_req > 1.0:
                 overridden = True
                 u_req = min(max(u_req, 0.0), 1.0)
-            tm_req = (1.0 - u_req) * td
-            lo = max(td - drive.te_max[k], -drive.tgen[k])
-            hi = min(td, drive.tm_max[k])
-            if lo > hi:  # beyond engine plus motor: deliver both maxima
-                lo = hi
-            tm = min(max(tm_req, lo), hi)
-            pb = interp1(tm, grid, row)
-            if pb > p_hi:  # the battery comes first: below ``lo`` the demand goes unmet
-                tm = self._torque_at_power(p_hi, -drive.tgen[k], tm, grid, row, keep_low=True)
-            elif pb < p_lo:
-                tm = self._torque_at_power(p_lo, hi, tm, grid, row, keep_low=False)
-            te = min(td - tm, drive.te_max[k])
-            shortfall = td - tm - te
-            if abs(tm - tm_req) > TORQUE_TOLERANCE_NM:
-                overridden = True
+            tm, te, shortfall, moved = self._split(drive, k, td, u_req, p_lo, p_hi)
+            overridden = overridden or moved
             brake = 0.0
             fuel = interp1(te, drive.engine_torque_grid, drive.fuel_rows[k])
             u_applied = te / td
@@ -310,21 +297,8 @@ class Plant:
             if on:
                 if u_req < 0.0:
                     overridden, u_req = True, 0.0
-                tm_req = (1.0 - u_req) * td
-                lo = max(td - drive.te_max[k], -drive.tgen[k])
-                hi = min(td, drive.tm_max[k])
-                if lo > hi:  # beyond engine plus motor: deliver both maxima
-                    lo = hi
-                tm = min(max(tm_req, lo), hi)
-                pm = interp1(tm, grid, row)
-                if pm > m_hi:  # the battery comes first: below ``lo`` the demand goes unmet
-                    tm = self._torque_at_power(m_hi, -drive.tgen[k], tm, grid, row, keep_low=True)
-                elif pm < m_lo:
-                    tm = self._torque_at_power(m_lo, hi, tm, grid, row, keep_low=False)
-                te = min(td - tm, drive.te_max[k])
-                shortfall = td - tm - te
-                if abs(tm - tm_req) > TORQUE_TOLERANCE_NM:
-                    overridden = True
+                tm, te, shortfall, moved = self._split(drive, k, td, u_req, m_lo, m_hi)
+                overridden = overridden or moved
                 fuel = interp1(te, drive.engine_torque_grid, drive.fuel_rows[k])
                 u_applied = te / td
             else:
@@ -375,6 +349,29 @@ class Plant:
             on,
             started,
         )
+
+    def _split(
+        self, drive: PreparedDrive, k: int, td: float, u_req: float, p_lo: float, p_hi: float
+    ) -> tuple[float, float, float, bool]:
+        """Motor and engine torque of a traction step with the engine on, for the split ``u_req``:
+        within the torque limits, and the motor's power within [p_lo, p_hi] (the battery comes
+        first: below the engine's limit the demand then goes unmet). (Tm, Te, shortfall, whether
+        the motor torque moved from the one asked for)."""
+        grid = drive.motor_torque_grid
+        row = drive.power_rows[k]
+        tm_req = (1.0 - u_req) * td
+        lo = max(td - drive.te_max[k], -drive.tgen[k])
+        hi = min(td, drive.tm_max[k])
+        if lo > hi:  # beyond engine plus motor: deliver both maxima
+            lo = hi
+        tm = min(max(tm_req, lo), hi)
+        pm = interp1(tm, grid, row)
+        if pm > p_hi:
+            tm = self._torque_at_power(p_hi, -drive.tgen[k], tm, grid, row, keep_low=True)
+        elif pm < p_lo:
+            tm = self._torque_at_power(p_lo, hi, tm, grid, row, keep_low=False)
+        te = min(td - tm, drive.te_max[k])
+        return tm, te, td - tm - te, abs(tm - tm_req) > TORQUE_TOLERANCE_NM
 
     @staticmethod
     def _torque_at_power(
