@@ -20,10 +20,19 @@ Per step, for positive demand while moving:
 
 Braking and standstill need no decision (the plant regenerates or idles): u = 1 without calling
 the network, as the rule does.
+
+Back ends (``backend=``, else ``$HEVMPC_DNN_BACKEND``, else ``"auto"``): ``"numpy"`` runs the
+steps above in NumPy; ``"c"`` in one call a step into C compiled in-process
+(``hevmpc.policies.neural_compiled``: the exported network, the guards and the safety layer, the
+same decisions to 1e-12); ``"auto"`` is C when it builds (a C compiler and the interpreter's
+headers), NumPy otherwise. ``describe()`` says which runs, and why.
 """
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +42,7 @@ from hevmpc.errors import InputError
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.features import FeatureExtractor
 from hevmpc.policies.network import Network
+from hevmpc.policies.neural_compiled import BOX, IDLE, CompiledGuards, CompiledStep, load_compiled
 from hevmpc.policies.rule import RulePolicy
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -43,6 +53,9 @@ _BISECTION_GAP = 1e-12
 _SOC_GRID_POINTS = 201
 _SOC_STEP_SAFETY = 1.5
 """Factor on the largest one-step SOC change at the power limit, for the interior fast path."""
+BACKENDS = ("auto", "numpy", "c")
+BACKEND_ENV = "HEVMPC_DNN_BACKEND"
+"""The back end when the constructor names none (default ``"auto"``)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,7 @@ class NeuralPolicy(Policy):
         fallback: Policy | None = None,
         allow_other_vehicle: bool = False,
         ood: str | None = None,
+        backend: str | None = None,
     ) -> None:
         super().__init__(vehicle)
         if policy_dir is None:
@@ -120,8 +134,20 @@ class NeuralPolicy(Policy):
         """Steps decided by the rule because an input was out of range (since the last reset)."""
         self.fallbacks_by_cause = {"box": 0, "distance": 0}
         """The fallbacks by what flagged them: a feature outside the box, or the distance."""
-        self.projections = 0
+        self._projections = 0
+        self._c_counts = bytearray(8)
+        """The compiled step's projections (one int64, native byte order)."""
+        self._build_backend(backend)
+
+    @property
+    def projections(self) -> int:
         """Steps where the safety layer moved u for the battery's power or SOC bounds."""
+        return self._projections + int.from_bytes(self._c_counts, sys.byteorder, signed=True)
+
+    @projections.setter
+    def projections(self, value: int) -> None:
+        self._projections = int(value)
+        self._c_counts[:] = bytes(8)
 
     @property
     def input_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -209,6 +235,38 @@ class NeuralPolicy(Policy):
         np.dot(self._distance, self._x_buffer, out=self._distance_out)
         return float(np.dot(self._distance_out, self._distance_out))
 
+    # -- back end ----------------------------------------------------------------------------------
+
+    def _build_backend(self, backend: str | None) -> None:
+        requested = backend or os.environ.get(BACKEND_ENV) or "auto"
+        if requested not in BACKENDS:
+            raise InputError(f"backend {requested!r}: one of {', '.join(BACKENDS)}")
+        self.backend_requested = requested
+        self._step: CompiledStep | None = None
+        self._step_decide: Callable[[Observation, bytearray], float | int] | None = None
+        self.backend = "numpy"
+        """The back end in use: ``"c"`` or ``"numpy"``."""
+        self.compiled = "not requested"
+        """Where the compiled step came from (``cache:PATH``, ``built:PATH``) or why there is none."""
+        if requested == "numpy":
+            return
+        guards = CompiledGuards(
+            features=self.features,
+            lower=tuple(self._lo),
+            upper=tuple(self._hi),
+            distance=self._distance,
+            distance_threshold=self.distance_threshold,
+            limits=self.safety_limits,
+            model=self._model,
+        )
+        step, self.compiled = load_compiled(self.network, guards)
+        if step is None:
+            if requested == "c":
+                raise InputError(f"backend 'c' unavailable ({self.compiled}); use backend 'numpy' or 'auto'")
+            return
+        self.backend = "c"
+        self._step, self._step_decide = step, step.decide
+
     # -- safety layer ----------------------------------------------------------------------------
 
     def _build_battery_model(self) -> None:
@@ -284,7 +342,7 @@ class NeuralPolicy(Policy):
         """Zero the fallback and projection counts and reset the fallback rule."""
         self.fallbacks = 0
         self.fallbacks_by_cause = {"box": 0, "distance": 0}
-        self.projections = 0
+        self.projections = 0  # both counts, the compiled step's too
         self._fallback.reset()
 
     def out_of_range(self, x: np.ndarray) -> bool:
@@ -298,6 +356,18 @@ class NeuralPolicy(Policy):
     def decide(self, obs: Observation) -> Decision:
         """The network's u(k), or the rule's (a fallback) if a feature is out of range, through the
         safety layer. Braking and standstill: engine only, without the network."""
+        step = self._step_decide
+        if step is not None:  # the compiled step: a split, or why there is none
+            result = step(obs, self._c_counts)
+            if result.__class__ is float:
+                return Decision(result)
+            if result == IDLE:
+                return _ENGINE_ONLY
+            self.fallbacks += 1
+            self.fallbacks_by_cause["box" if result == BOX else "distance"] += 1
+            assert self._step is not None
+            u = self._step.safe_split(self._fallback.decide(obs).u, obs, self._c_counts)
+            return Decision(u, fallback=True)
         if not obs.moving or obs.demand_torque_nm <= 0.0:
             return _ENGINE_ONLY
         x = self.features(obs, self._x)
@@ -331,4 +401,7 @@ class NeuralPolicy(Policy):
             "fallbacks_distance": self.fallbacks_by_cause["distance"],
             "safety_projections": self.projections,
             "fallback_strategy": self._fallback.name,
+            "backend": self.backend,
+            "backend_requested": self.backend_requested,
+            "compiled": self.compiled,
         }
