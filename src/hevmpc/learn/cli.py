@@ -24,6 +24,21 @@ def train_command(
             help="Network inputs: paper (SOC, previewed accelerations), all, or comma-separated names.",
         ),
     ] = None,
+    dagger: Annotated[
+        int | None,
+        typer.Option(
+            "--dagger",
+            help="DAgger rounds K after the first training (default: [dagger] rounds of the settings): "
+            "roll the network out on --drives, label its states with the NMPC, aggregate, retrain.",
+        ),
+    ] = None,
+    drives: Annotated[
+        Path | None,
+        typer.Option(
+            "--drives",
+            help="DAgger's drives: a folder of hevmpc route drives (its trained drives) or of cycle CSVs.",
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar, nothing printed.")] = False,
 ) -> None:
@@ -39,6 +54,9 @@ def train_command(
         features=features,
         force=force,
         progress=sys.stdout.isatty() and not quiet,
+        dagger=dagger,
+        drives=drives,
+        log=None if quiet else typer.echo,
     )
     if not quiet:
         e = meta["errors"]
@@ -48,3 +66,8 @@ def train_command(
             f"validation MSE {e['validation_mse']:.3g}, test MSE {e['test_mse']:.3g} "
             f"(mean predictor {e['test_mse_mean_predictor']:.3g}) -> {out}"
         )
+        for r in (meta.get("dagger") or {}).get("per_round", []):
+            typer.echo(
+                f"  DAgger round {r['round']}: closed loop vs NMPC fuel {r['fuel_gap_pct']:+.3f} % "
+                f"(SOC-corrected {r['fuel_gap_soc_corrected_pct']:+.3f} %), {r['samples']} samples"
+            )

@@ -122,12 +122,29 @@ class PolicySettings(_Frozen):
     """Added to the covariance's diagonal (normalised units) before inverting it."""
 
 
+class DaggerSettings(_Frozen):
+    """``[dagger]``: rounds of DAgger after the first training (``hevmpc.learn.dagger``)."""
+
+    rounds: int = Field(ge=0)
+    """K: roll out the network, label the states it visits with the NMPC, aggregate, retrain;
+    K times. 0: the plain training."""
+    soc0: list[float] = Field(min_length=1)
+    """Initial SOCs of the closed-loop rollouts (every drive from each)."""
+    workers: int = Field(ge=1)
+    """Worker processes of the rollouts (one drive and SOC a job)."""
+    dp_reference: bool
+    """Also report each round's gap against the DP held to each rollout's final SOC (the
+    points of ``vs_dp_eq_pct``, the network's less the NMPC's): one DP per rollout."""
+
+
 class QuickSettings(_Frozen):
     """``[quick]``: the smaller budget of ``--quick`` (``TrainConfig.quick_variant``)."""
 
     max_epochs: int = Field(ge=1)
     max_growth: int = Field(ge=0)
     trainings_per_structure: int = Field(ge=1)
+    dagger_rounds: int = Field(ge=0)
+    """DAgger rounds under --quick (at most ``[dagger] rounds``)."""
     max_train_samples: int = Field(ge=1)
     """Training rows kept (evenly spaced) under --quick."""
 
@@ -140,6 +157,7 @@ class TrainConfig(_Frozen):
     structure: StructureSettings
     training: TrainingSettings
     policy: PolicySettings
+    dagger: DaggerSettings
     quick: QuickSettings
     max_train_samples: int | None = None
     """Training rows kept (evenly spaced); None keeps all. Set by --quick."""
@@ -163,8 +181,15 @@ class TrainConfig(_Frozen):
                     }
                 ),
                 "max_train_samples": q.max_train_samples,
+                "dagger": self.dagger.model_copy(
+                    update={"rounds": min(q.dagger_rounds, self.dagger.rounds), "dp_reference": False}
+                ),
             }
         )
+
+    def with_dagger(self, rounds: int) -> TrainConfig:
+        """The same settings with ``dagger.rounds`` replaced."""
+        return self.model_copy(update={"dagger": self.dagger.model_copy(update={"rounds": rounds})})
 
     def with_seed(self, seed: int) -> TrainConfig:
         """The same settings with ``training.seed`` replaced."""

@@ -19,7 +19,7 @@ the trainings that were there.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,11 +27,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hevmpc.cycles.cycle import Cycle
+from hevmpc.errors import InputError
 from hevmpc.learn.config import TrainConfig, load_train_config
+from hevmpc.learn.dagger import Expert
 from hevmpc.learn.dataset import Dataset, Split, split_by_drive
 from hevmpc.policies.features import paper_features, parse_features
 from hevmpc.policies.network import POLICY_JSON, Network, minmax_normalisation
 from hevmpc.progress import progress_bar
+from hevmpc.vehicle.vehicle import Vehicle
 
 FloatArray = NDArray[np.float64]
 
@@ -136,15 +140,17 @@ def train_network(
     config: TrainConfig,
     *,
     on_epoch: Callable[[int], None] | None = None,
+    split_drives: dict[str, list[str]] | None = None,
 ) -> TrainResult:
     """Select the inputs, search the structures, train, and return the chosen network.
 
     ``on_epoch(n)`` is called with the number of epochs just done (for a progress bar).
+    ``split_drives`` (set -> drive names) fixes the split instead of the seed's (``split_like``).
     """
     from hevmpc.learn.training import torch_threads
 
     with torch_threads(config.training.threads):
-        return _train_network(select_inputs(dataset, config), config, on_epoch)
+        return _train_network(select_inputs(dataset, config), config, on_epoch, split_drives)
 
 
 def train_policy(
@@ -157,14 +163,26 @@ def train_policy(
     features: str | list[str] | None = None,
     force: bool = False,
     progress: bool = False,
+    dagger: int | None = None,
+    drives: str | Path | Sequence[Cycle] | None = None,
+    lambda_file: str | Path | None = None,
+    vehicle: Vehicle | str | None = None,
+    work_dir: str | Path | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """What `hevmpc train` does: dataset folder in, POLICY_DIR out (whole or not at all).
 
     ``config`` is a TrainConfig, a TOML file merged over the defaults, or None (defaults);
     ``quick`` applies its [quick] budget, ``seed`` replaces its seed, ``features`` its inputs
     (``"paper"``, ``"all"``, a list or a comma-separated string of names). Returns policy.json.
+
+    DAgger (``hevmpc.learn.dagger``): ``dagger`` replaces ``[dagger] rounds``; with rounds > 0
+    ``drives`` (cycles, or a folder: a route-drives folder's trained drives, else its CSVs) are
+    rolled out; the NMPC labelling them is ``vehicle``'s (default: the dataset's, by name) with
+    ``lambda_file`` (default: the one the dataset was collected with). Rounds are kept in
+    ``work_dir`` (default ``OUT.dagger`` beside the output, removed when done) for a rerun to
+    resume; ``log`` gets one line a round.
     """
-    from hevmpc.errors import InputError
     from hevmpc.learn.dataset import load_dataset
     from hevmpc.outputs import atomic_output_dir, check_output_dir
 
@@ -184,7 +202,15 @@ def train_policy(
         settings = settings.model_copy(
             update={"inputs": settings.inputs.model_copy(update={"features": chosen})}
         )
+    if dagger is not None:
+        if dagger < 0:
+            raise InputError(f"--dagger {dagger}: must be a non-negative number of rounds")
+        settings = settings.with_dagger(dagger)
     dataset = load_dataset(data)
+    if settings.dagger.rounds > 0:
+        return _train_with_dagger(
+            dataset, settings, out, force, progress, drives, lambda_file, vehicle, work_dir, log
+        )
     with progress_bar(
         training_budget(settings), label="training", unit="epochs", enabled=progress
     ) as advance:
@@ -195,18 +221,162 @@ def train_policy(
     return meta
 
 
+DAGGER_SUFFIX = ".dagger"
+
+
+def _train_with_dagger(
+    dataset: Dataset,
+    settings: TrainConfig,
+    out: Path,
+    force: bool,
+    progress: bool,
+    drives: str | Path | Sequence[Cycle] | None,
+    lambda_file: str | Path | None,
+    vehicle: Vehicle | str | None,
+    work_dir: str | Path | None,
+    log: Callable[[str], None] | None,
+) -> dict[str, Any]:
+    import shutil
+
+    from hevmpc.learn.dagger import run_dagger, summary
+    from hevmpc.outputs import atomic_output_dir
+
+    k = settings.dagger.rounds
+    if drives is None:
+        raise InputError(f"--dagger {k}: DAgger needs the drives to roll the network out on (--drives DIR)")
+    expert = dagger_expert(dataset, vehicle, lambda_file)
+    cycles = (
+        load_drives(drives, expert.vehicle.sample_time_s) if isinstance(drives, (str, Path)) else list(drives)
+    )
+    if not cycles:
+        raise InputError("--drives: no drives to roll out on")
+    scratch = Path(work_dir) if work_dir is not None else out.with_name(out.name + DAGGER_SUFFIX)
+
+    def train(
+        data: Dataset, config: TrainConfig, split: dict[str, list[str]] | None, label: str
+    ) -> TrainResult:
+        with progress_bar(training_budget(config), label=label, unit="epochs", enabled=progress) as advance:
+            return train_network(data, config, on_epoch=advance, split_drives=split)
+
+    outcome = run_dagger(dataset, settings, cycles, expert, scratch, train=train, write=write_policy, log=log)
+    with atomic_output_dir(out, force=force) as tmp:
+        shutil.rmtree(tmp)
+        shutil.copytree(outcome.policy_dir, tmp)
+        meta = json.loads((tmp / POLICY_JSON).read_text())
+        meta["dagger"] = summary(outcome, settings)
+        (tmp / POLICY_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+    shutil.rmtree(scratch, ignore_errors=True)
+    result: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())
+    return result
+
+
+def dagger_expert(dataset: Dataset, vehicle: Vehicle | str | None, lambda_file: str | Path | None) -> Expert:
+    """The NMPC that labels DAgger's states: ``vehicle`` (default: the dataset's, by its name;
+    refused if its content differs from the one that made the data) with ``lambda_file``
+    (default: the dataset's collection's, else the vehicle's as ``hevmpc collect`` chooses it)."""
+    from hevmpc.dp.study import nmpc_lambda
+    from hevmpc.vehicle.registry import resolve_vehicle
+
+    made = dict(dataset.meta.get("vehicle") or {})
+    made_hash = made.get("content_sha256")
+    if isinstance(vehicle, Vehicle):
+        veh = vehicle
+    elif vehicle is not None:
+        veh = resolve_vehicle(vehicle)
+    else:  # the built-in vehicle whose content made the data
+        from hevmpc.vehicle.registry import vehicle_names
+
+        known = [v for v in (resolve_vehicle(n) for n in vehicle_names()) if v.content_hash == made_hash]
+        if made_hash is not None and not known:
+            raise InputError(
+                f"{dataset.path}: collected with vehicle {made.get('name', '?')!r}, not a built-in one: "
+                "DAgger needs that vehicle (train_policy(vehicle=...))"
+            )
+        veh = known[0] if known else Vehicle.default()
+    if made_hash is not None and made_hash != veh.content_hash:
+        raise InputError(
+            f"{dataset.path}: collected with vehicle {made.get('name', '?')!r} ({str(made_hash)[:12]}), not "
+            f"{veh.params.name!r} ({veh.content_hash[:12]}): DAgger's NMPC must be the one that labelled it"
+        )
+    if lambda_file is None:
+        config = dataset.meta.get("config") or {}
+        recorded = (config.get("config") or {}).get("lambda_file") if isinstance(config, dict) else None
+        if recorded is not None:
+            if not Path(recorded).is_file():
+                raise InputError(
+                    f"{dataset.path}: collected with the NMPC lambda {recorded}, which is gone "
+                    "(give lambda_file)"
+                )
+            lambda_file = recorded
+    factor, _origin = nmpc_lambda(veh, lambda_file)
+    return Expert(vehicle=veh, equivalence_factor=factor, horizon=dataset.horizon)
+
+
+def load_drives(folder: str | Path, sample_time_s: float) -> list[Cycle]:
+    """The drives of ``--drives``: a route-drives folder's trained drives, or every cycle CSV of
+    a folder by file name; at the vehicle's sample time."""
+    from hevmpc.cycles.route.drives import DRIVES_FILE, DriveSet
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder (--drives takes a folder of cycle CSVs or of route drives)")
+    if (folder / DRIVES_FILE).exists():
+        cycles = DriveSet.from_dir(folder).trained
+        if not cycles:
+            raise InputError(f"{folder}: none of its route drives is in the trained set")
+    else:
+        files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".csv")
+        if not files:
+            raise InputError(f"{folder}: no cycle files (*.csv) and no {DRIVES_FILE}")
+        cycles = [Cycle.from_csv(p, sample_time_s=sample_time_s) for p in files]
+    for c in cycles:
+        if abs(c.sample_time_s - sample_time_s) > 1e-12:
+            raise InputError(
+                f"{folder}: drive {c.name!r} has sample time {c.sample_time_s:g} s, "
+                f"the vehicle {sample_time_s:g} s"
+            )
+    return cycles
+
+
+def split_of(dataset: Dataset, config: TrainConfig) -> Split:
+    """The seeded train / validation / test split of ``dataset``'s drives (``split_by_drive``)."""
+    return split_by_drive(
+        dataset,
+        config.split.validation_fraction,
+        config.split.test_fraction,
+        np.random.default_rng(np.random.SeedSequence(config.training.seed, spawn_key=(0,))),
+    )
+
+
+def split_like(dataset: Dataset, drives: dict[str, list[str]]) -> Split:
+    """``dataset``'s rows dealt out as ``drives`` (set -> drive names) says; a drive it does not
+    name goes to training (DAgger's samples follow the drive they were visited on)."""
+    held = {d for key in ("validation", "test") for d in drives[key]}
+    rows = {
+        key: np.flatnonzero(np.isin(dataset.drive_id, np.asarray(drives[key], dtype=object))).astype(np.int64)
+        for key in ("validation", "test")
+    }
+    held_ids = np.asarray(sorted(held), dtype=object)
+    train = np.flatnonzero(~np.isin(dataset.drive_id, held_ids)).astype(np.int64)
+    extra = sorted(set(dataset.drives) - held - set(drives["train"]))
+    return Split(
+        train=train,
+        validation=rows["validation"],
+        test=rows["test"],
+        drives={**{k: sorted(v) for k, v in drives.items()}, "train": sorted([*drives["train"], *extra])},
+    )
+
+
 def _train_network(
-    dataset: Dataset, config: TrainConfig, on_epoch: Callable[[int], None] | None
+    dataset: Dataset,
+    config: TrainConfig,
+    on_epoch: Callable[[int], None] | None,
+    split_drives: dict[str, list[str]] | None = None,
 ) -> TrainResult:
     from hevmpc.learn.training import Problem, train_one
 
     seed = config.training.seed
-    split = split_by_drive(
-        dataset,
-        config.split.validation_fraction,
-        config.split.test_fraction,
-        np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0,))),
-    )
+    split = split_of(dataset, config) if split_drives is None else split_like(dataset, split_drives)
     train_rows = subsample(split.train, config.max_train_samples)
     x_train, y_train = dataset.subset(train_rows)
     x_center, x_gain = minmax_normalisation(x_train)
@@ -373,11 +543,17 @@ def table_one(dataset: Dataset, config: TrainConfig, result: TrainResult) -> dic
     }
 
 
-def write_policy(directory: Path, dataset: Dataset, config: TrainConfig, result: TrainResult) -> None:
-    """Weights, policy.json and the figures into an existing (temporary) folder."""
+def write_policy(
+    directory: Path,
+    dataset: Dataset,
+    config: TrainConfig,
+    result: TrainResult,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Weights, policy.json (with ``extra``'s keys) and the figures into an existing (temporary) folder."""
     from hevmpc.learn.figures import error_histogram, learning_curves, structure_search_plot
 
-    replace(result.network, info=policy_info(dataset, config, result)).save(directory)
+    replace(result.network, info={**policy_info(dataset, config, result), **(extra or {})}).save(directory)
     error_histogram(result.test_errors, directory / "error_histogram.png")
     learning_curves(result.curves, result.best_epoch, directory / "learning_curves.png")
     structure_search_plot(result.structure_search, directory / "structure_search.png")

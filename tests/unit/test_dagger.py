@@ -1,0 +1,214 @@
+"""DAgger (issue 14): the labels are the NMPC's on the states the network visited, rounds are
+counted and aggregated, K = 0 is the plain training, a kept round is resumed, bad input is exit 2."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from tests.conftest import urban_cycle
+
+from hevmpc.cli import main
+from hevmpc.data.collect import CollectionConfig, Episode, run_episode
+from hevmpc.learn.config import default_train_config
+from hevmpc.learn.dagger import (
+    EPISODE_BASE,
+    LABELS_FILE,
+    Expert,
+    aggregate,
+    nmpc_sample,
+    run_dagger,
+)
+from hevmpc.learn.dataset import load_dataset, write_dataset
+from hevmpc.learn.train import dagger_expert, split_like, train_network, train_policy, write_policy
+from hevmpc.policies.base import Decision, Policy
+from hevmpc.policies.features import FeatureExtractor
+from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.nmpc import NmpcPolicy
+from hevmpc.sim.simulator import simulate
+from hevmpc.vehicle.vehicle import Vehicle
+
+HORIZON = 4
+DRIVES = [urban_cycle(75, 9.0 + 2.0 * i, f"d{i}") for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """A tiny NMPC dataset: three 75 s drives from SOC 0.6."""
+    config = CollectionConfig(soc0=[0.6], min_samples=1, horizon=HORIZON, seed=1)
+    frames = [run_episode(Episode(i, d, 0.6), config) for i, d in enumerate(DRIVES)]
+    out = tmp_path_factory.mktemp("dagger") / "data"
+    frame = pd.concat(frames, ignore_index=True)
+    features = [
+        c for c in frame.columns if c not in ("drive_id", "step", "episode", "soc0", "status", "solve_us")
+    ]
+    features = [f for f in features if not f.startswith("u_")]
+    write_dataset(
+        out,
+        frame,
+        {
+            "features": features,
+            "horizon": HORIZON,
+            "vehicle": {"name": "paper", "content_sha256": Vehicle.default().content_hash},
+        },
+    )
+    return out
+
+
+def tiny(rounds: int):
+    c = default_train_config()
+    return c.model_copy(
+        update={
+            "structure": c.structure.model_copy(
+                update={
+                    "initial_hidden": (4, 3),
+                    "growth_step": (0, 0),
+                    "max_growth": 0,
+                    "trainings_per_structure": 1,
+                }
+            ),
+            "training": c.training.model_copy(update={"max_epochs": 5}),
+            "dagger": c.dagger.model_copy(update={"rounds": rounds, "workers": 1, "dp_reference": False}),
+        }
+    )
+
+
+def fit(data, config, split, label):
+    return train_network(data, config, split_drives=split)
+
+
+def weights(folder):
+    with np.load(folder / "weights.npz") as w:
+        return {k: w[k] for k in w.files}
+
+
+@pytest.fixture(scope="module")
+def two_rounds(data_dir, tmp_path_factory):
+    dataset = load_dataset(data_dir)
+    scratch = tmp_path_factory.mktemp("scratch")
+    expert = dagger_expert(dataset, None, None)
+    outcome = run_dagger(dataset, tiny(2), DRIVES, expert, scratch, train=fit, write=write_policy)
+    return dataset, expert, scratch, outcome
+
+
+class _Asking(Policy):
+    """The network decides; an NMPC of its own is asked at every traction step (the test's copy)."""
+
+    name = "dnn"
+
+    def __init__(self, network: NeuralPolicy, nmpc: NmpcPolicy, features) -> None:
+        super().__init__(network.vehicle)
+        self.network, self.nmpc = network, nmpc
+        self.extract = FeatureExtractor(features)
+        self.rows: list = []
+
+    @property
+    def preview_steps(self) -> int:
+        return HORIZON
+
+    def decide(self, obs) -> Decision:
+        if obs.moving and obs.demand_torque_nm > 0:
+            u, status, _ = nmpc_sample(self.nmpc.step(obs), HORIZON)
+            self.rows.append(
+                (obs.step, obs.soc, self.extract(obs, np.empty(len(self.extract.names))), u, status)
+            )
+        return self.network.decide(obs)
+
+
+def test_labels_are_the_nmpc_s_on_the_states_the_network_visited(two_rounds):
+    dataset, expert, scratch, _ = two_rounds
+    labels = pd.read_parquet(scratch / "round-00" / LABELS_FILE)
+    vehicle = expert.vehicle
+    for i, drive in enumerate(DRIVES):
+        network = NeuralPolicy(vehicle, policy_dir=scratch / "round-00" / "policy", horizon=HORIZON)
+        nmpc = NmpcPolicy(vehicle, horizon=HORIZON, equivalence_factor=expert.equivalence_factor)
+        asking = _Asking(network, nmpc, dataset.features)
+        trace = simulate(drive, asking, soc0=0.6, horizon=HORIZON)
+        mine = labels[labels["drive_id"] == drive.name].sort_values("step")
+        assert set(mine["episode"]) == {EPISODE_BASE + i}
+        assert list(mine["step"]) == [r[0] for r in asking.rows]
+        # the states are the network's closed loop (its SOC trace), not the NMPC's own
+        np.testing.assert_array_equal(mine["soc"], trace["soc"][[r[0] for r in asking.rows]])
+        np.testing.assert_array_equal(
+            mine[list(dataset.features)].to_numpy(), np.array([r[2] for r in asking.rows])
+        )
+        np.testing.assert_array_equal(
+            mine[[f"u_{j}" for j in range(HORIZON)]].to_numpy(), [r[3] for r in asking.rows]
+        )
+        own = dataset.inputs[dataset.drive_id == drive.name, dataset.features.index("soc")]
+        assert not np.array_equal(np.sort(own), np.sort(mine["soc"].to_numpy()))
+
+
+def test_rounds_aggregate_and_keep_the_split(two_rounds):
+    dataset, _, scratch, outcome = two_rounds
+    assert [r["round"] for r in outcome.rounds] == [0, 1, 2]
+    assert not (scratch / "round-02" / LABELS_FILE).exists()  # the last round is only measured
+    added = [r["samples_labelled"] for r in outcome.rounds]
+    assert added[0] > 0 and added[1] > 0 and added[2] == 0
+    assert [r["samples"] for r in outcome.rounds] == [
+        dataset.n_samples,
+        dataset.n_samples + added[0],
+        dataset.n_samples + added[0] + added[1],
+    ]
+    assert outcome.dataset.n_samples == outcome.rounds[-1]["samples"]
+    for r in outcome.rounds:
+        assert np.isfinite(r["fuel_gap_pct"]) and len(r["rollouts"]) == len(DRIVES)
+    first = json.loads((scratch / "round-00" / "policy" / "policy.json").read_text())
+    later = json.loads((scratch / "round-02" / "policy" / "policy.json").read_text())
+    assert later["training_data"]["drives"] == first["training_data"]["drives"]
+    split = split_like(outcome.dataset, first["training_data"]["drives"])
+    for name, rows in (("train", split.train), ("validation", split.validation), ("test", split.test)):
+        assert set(outcome.dataset.drive_id[rows]) <= set(first["training_data"]["drives"][name])
+    frame = pd.read_parquet(scratch / "round-00" / LABELS_FILE)
+    assert aggregate(dataset, [frame]).n_samples == dataset.n_samples + int((frame["status"] == "ok").sum())
+
+
+def test_a_kept_round_is_resumed(two_rounds):
+    dataset, expert, scratch, outcome = two_rounds
+    lines: list[str] = []
+    again = run_dagger(dataset, tiny(2), DRIVES, expert, scratch, train=None, write=None, log=lines.append)  # type: ignore[arg-type]
+    assert [r["fuel_gap_pct"] for r in again.rounds] == [r["fuel_gap_pct"] for r in outcome.rounds]
+    assert all("kept from an earlier run" in line for line in lines)
+
+
+def test_zero_rounds_is_the_plain_training(data_dir, two_rounds, tmp_path):
+    _, _, scratch, _ = two_rounds
+    plain = train_policy(data_dir, tmp_path / "plain", config=tiny(0))
+    zero = train_policy(data_dir, tmp_path / "zero", config=tiny(3), dagger=0, drives=DRIVES)
+    assert "dagger" not in plain and "dagger" not in zero
+    for key, value in weights(tmp_path / "plain").items():
+        np.testing.assert_array_equal(value, weights(tmp_path / "zero")[key])
+        np.testing.assert_array_equal(value, weights(scratch / "round-00" / "policy")[key])
+
+
+def test_train_policy_with_dagger_writes_the_rounds(data_dir, tmp_path):
+    lines: list[str] = []
+    meta = train_policy(data_dir, tmp_path / "p", config=tiny(1), drives=DRIVES, log=lines.append)
+    assert [r["round"] for r in meta["dagger"]["per_round"]] == [0, 1]
+    assert meta["dagger"]["rounds"] == 1 and len(meta["dagger"]["nmpc_fuel_kg"]) == len(DRIVES)
+    assert sum("dagger round" in line for line in lines) == 2
+    assert not (tmp_path / "p.dagger").exists()  # the scratch goes once the policy is in place
+
+
+def test_negative_rounds_are_one_error_line(data_dir, tmp_path, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["train", "--data", str(data_dir), "--dagger", "-1", "--out", str(tmp_path / "p")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert done.value.code == 2
+    assert len(err) == 1 and err[0].startswith("error: ") and "--dagger -1" in err[0], err
+    assert not (tmp_path / "p").exists()
+
+
+def test_rounds_without_drives_are_one_error_line(data_dir, tmp_path, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["train", "--data", str(data_dir), "--dagger", "2", "--out", str(tmp_path / "p")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert done.value.code == 2 and len(err) == 1 and "--drives" in err[0], err
+
+
+def test_expert_is_the_vehicle_of_the_data(data_dir):
+    expert = dagger_expert(load_dataset(data_dir), None, None)
+    assert isinstance(expert, Expert) and expert.vehicle.content_hash == Vehicle.default().content_hash
+    assert expert.horizon == HORIZON
