@@ -1,0 +1,131 @@
+"""RL baselines on the Gymnasium environment: train SAC, PPO or TD3 (Stable-Baselines3) on the
+default route's trained drives, score on its untrained drives with ``hevmpc.envs.evaluate``
+against the rule and the DP held to the same final SOC (issue 18, docs/envs.md "Baselines").
+
+    .venv/bin/python benchmarks/rl_baselines.py --algo sac --steps 100000 --seed 0 \\
+        --operation full --out runs/rl/sac-full-s0
+
+Writes ``OUT/results.json`` (settings, wall times, steps, per-drive scores with their summaries),
+``OUT/results.csv`` (one row per scored drive) and the model (``OUT/model/model.zip``,
+``vecnormalize.pkl``), and prints one table. Torch runs on one thread (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+from hevmpc.envs.baselines import ALGORITHMS, BaselineResult, BaselineSettings, score_baseline, train_baseline
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def print_table(result: BaselineResult) -> None:
+    s = result.settings
+    print(
+        f"{s.algo.upper()} in {s.vehicle} operation, {result.steps:,} steps ({result.episodes} episodes), "
+        f"seed {s.seed}: trained in {result.train_wall_s:.0f} s, scored in {result.eval_wall_s:.0f} s"
+    )
+    head = ["drive", "fuel kg", "SOC_f", "vs DP eq. %", "rule vs DP eq. %", "DP saving captured %",
+            "NEC %", "J1711 CS", "violations"]  # fmt: skip
+    rows = [
+        [
+            c.cycle,
+            f"{c.fuel_kg:.4f}",
+            f"{c.soc_final:.3f}",
+            _fmt(c.vs_dp_eq_pct, "+.2f"),
+            _fmt(c.rule_vs_dp_eq_pct, "+.2f"),
+            _fmt(c.dp_saving_captured_pct, ".1f"),
+            _fmt(c.nec_pct, "+.2f"),
+            "yes" if c.charge_sustaining else "no",
+            str(c.violations),
+        ]
+        for c in result.scores
+    ]
+
+    def mean(values: list[float | None]) -> float | None:
+        present = [v for v in values if v is not None]
+        return statistics.fmean(present) if present else None
+
+    sc = result.scores
+    rows.append(
+        [
+            "mean",
+            f"{statistics.fmean(c.fuel_kg for c in sc):.4f}",
+            f"{statistics.fmean(c.soc_final for c in sc):.3f}",
+            _fmt(mean([c.vs_dp_eq_pct for c in sc]), "+.2f"),
+            _fmt(mean([c.rule_vs_dp_eq_pct for c in sc]), "+.2f"),
+            _fmt(mean([c.dp_saving_captured_pct for c in sc]), ".1f"),
+            "",
+            f"{sum(c.charge_sustaining for c in sc)}/{len(sc)}",
+            str(sum(c.violations for c in sc)),
+        ]
+    )
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    print(" | ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)))
+    print("-+-".join("-" * w for w in widths))
+    for r in rows:
+        print(" | ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", choices=ALGORITHMS, default="sac")
+    parser.add_argument("--steps", type=int, default=100_000, help="training budget, environment steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--operation", choices=("paper", "full"), default="full", help="the vehicle")
+    parser.add_argument("--train-cycles", default="trained", help="drive set trained on")
+    parser.add_argument("--eval-cycles", default="untrained", help="drive set scored on")
+    parser.add_argument("--out", type=Path, required=True, help="folder for results.json/.csv and the model")
+    parser.add_argument("--verbose", action="store_true", help="SB3's training log on stdout")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(1)
+    settings = BaselineSettings(
+        algo=args.algo,
+        steps=args.steps,
+        seed=args.seed,
+        vehicle=args.operation,
+        train_cycles=args.train_cycles,
+    )
+    trained = train_baseline(settings, verbose=1 if args.verbose else 0)
+    result = score_baseline(trained, args.eval_cycles)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    trained.save(args.out / "model")
+    machine = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "processor": platform.processor() or platform.machine(),
+    }
+    from importlib.metadata import version
+
+    machine["stable_baselines3"] = version("stable-baselines3")
+    payload = {**result.to_dict(), "eval_cycles": args.eval_cycles, "machine": machine}
+    (args.out / "results.json").write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    rows = result.rows()
+    with (args.out / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*rows[0], "train_wall_s", "steps"])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({**row, "train_wall_s": f"{result.train_wall_s:.1f}", "steps": result.steps})
+    print_table(result)
+    print(f"load average at the end: {machine['load_average']}; written: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
