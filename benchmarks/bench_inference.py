@@ -1,19 +1,34 @@
-"""Decision time of the DNN-MPC: the NumPy policy against the exported C called through ctypes.
+"""Decision time of the DNN-MPC: NumPy, C in-process, the exported C alone, and the NMPC.
 
-A policy of the paper's largest searched structure ({25, 25, 15}, 11 inputs, 10 outputs; random
-weights, timing does not depend on their values) is saved, exported to C and compiled with gcc
--O2. Timed per call, median over all traction steps of WLTC class 3b at SOC 0.6:
+A policy of the paper's largest searched structure ({25, 25, 15}, 10 outputs; random weights,
+timing does not depend on their values) with the default study's 32 inputs (``--features all``:
+SOC, 10 previewed accelerations, the speed, 10 previewed demands and speeds; ``paper``: SOC and
+the accelerations, 11), or a trained one (``--policy DIR``), is saved, exported to C and compiled
+with gcc -O2.
 
-- ``decide``: ``NeuralPolicy.decide`` (features from the observation, range guard, network u(k),
-  safety layer), what the simulator's ``compute_us`` measures;
+Closed loop (``--cycle``, default UDDS, from SOC 0.6), one run after the other in this process:
+the simulator's ``compute_us`` per step (what the report's Table III shows), median over all
+steps and over the traction steps (where the network decides), for
+
+- ``dnn numpy``: ``NeuralPolicy(backend="numpy")``;
+- ``dnn c``: ``NeuralPolicy(backend="c")``, one call a step into the compiled extension
+  (``hevmpc.policies.neural_compiled``);
+- ``nmpc``: the default NMPC (``default_nmpc.toml``; ``--nmpc-solvers``, e.g. ``sqp,sqp-c``), and
+  the ratios NMPC / DNN.
+
+Per call on prepared inputs, median over the traction steps of WLTC class 3b at SOC 0.6:
+
+- ``decide``: ``NeuralPolicy.decide`` of either back end on prebuilt observations;
 - ``network``: ``NeuralPolicy.network_u0`` alone (NumPy, folded normalisation);
 - ``c (ctypes)``: ``hevmpc_policy_eval`` through ctypes, buffers prepared (the call overhead
-  of ctypes, ~1 us, dominates);
+  of ctypes dominates);
 - ``c (native)``: the same function timed in a C loop (clock_gettime), what a controller pays.
 
-Goals: under 10 us in Python, under 1 us in C.
+Goals (issue 14): decide with the compiled path at most 3 us (median) and at least 100x faster
+than the NMPC in the same run.
 
-    .venv/bin/python benchmarks/bench_inference.py [--hidden 25,25,15] [--repeats 5]
+    .venv/bin/python benchmarks/bench_inference.py [--hidden 25,25,15] [--features all|paper]
+        [--policy DIR] [--cycle udds] [--nmpc-solvers sqp] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -31,11 +46,12 @@ import numpy as np
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.export.c_code import write_c
 from hevmpc.export.parity import CPolicy, compile_c, random_inputs
-from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.base import Observation, Policy, Preview
 from hevmpc.policies.features import paper_features
-from hevmpc.policies.network import random_network
+from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural import NeuralPolicy
-from hevmpc.sim.simulator import preview_windows
+from hevmpc.policies.nmpc import NmpcPolicy
+from hevmpc.sim.simulator import preview_windows, simulate
 from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -63,6 +79,34 @@ int main(int argc, char **argv) {
     return 0;
 }
 """
+
+
+def all_features(horizon: int) -> list[str]:
+    """The default study's inputs (``hevmpc.data.collect.default_features``)."""
+    return [
+        *paper_features(horizon),
+        "speed_mps",
+        *(f"demand_torque_{i}" for i in range(horizon)),
+        *(f"speed_{i}" for i in range(horizon)),
+    ]
+
+
+def feature_ranges(features: list[str]) -> np.ndarray:
+    spans = {"soc": (0.3, 0.9), "accel": (-4.0, 4.0), "speed": (0.0, 40.0), "demand": (-100.0, 400.0)}
+    return np.array([spans[name.split("_")[0]] for name in features])
+
+
+def closed_loop_us(policy: Policy, cycle_name: str, horizon: int) -> tuple[float, float, int]:
+    """Median compute_us over all steps and over the traction steps of one closed-loop run, and
+    the run's fallbacks."""
+    run = simulate(standard_cycle(cycle_name), policy, soc0=0.6, horizon=horizon)
+    frame = run.to_dataframe()
+    traction = frame[(frame["demand_torque_nm"] > 0) & (frame["speed_mps"] > 0)]
+    return (
+        float(frame["compute_us"].median()),
+        float(traction["compute_us"].median()),
+        int(run.summary()["fallbacks"]),
+    )
 
 
 def observations(vehicle: Vehicle, soc: float) -> list[Observation]:
@@ -107,16 +151,28 @@ def per_call_us(function, items, repeats: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hidden", default="25,25,15")
+    parser.add_argument("--features", choices=("all", "paper"), default="all")
+    parser.add_argument("--policy", type=Path, default=None, help="a trained policy folder instead")
+    parser.add_argument("--cycle", default="udds")
+    parser.add_argument("--nmpc-solvers", default="sqp", help="comma-separated: sqp, sqp-c, ipopt, ...")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    hidden = tuple(int(n) for n in args.hidden.split(","))
     vehicle = Vehicle.default()
-    ranges = np.array([(0.3, 0.9)] + [(-4.0, 4.0)] * HORIZON)
-    network = random_network(paper_features(HORIZON), HORIZON, hidden, ranges, np.random.default_rng(0))
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        network.save(root)
-        policy = NeuralPolicy(vehicle, policy_dir=root, horizon=HORIZON)
+        if args.policy is None:
+            hidden = tuple(int(n) for n in args.hidden.split(","))
+            features = all_features(HORIZON) if args.features == "all" else paper_features(HORIZON)
+            rng = np.random.default_rng(0)
+            network = random_network(features, HORIZON, hidden, feature_ranges(features), rng)
+            network.save(root)
+            policy_dir = root
+        else:
+            network = Network.load(args.policy)
+            policy_dir = args.policy
+        origin = "random weights" if args.policy is None else str(args.policy)
+        policy = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON, backend="numpy")
+        compiled = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON, backend="c")
         obs = observations(vehicle, 0.6)
         xs = [policy.features(o, np.empty(network.n_inputs)).copy() for o in obs]
         write_c(network, root, "benchmark")
@@ -134,15 +190,42 @@ def main() -> None:
             for _ in range(3)
         ]
 
+        loop = {
+            "dnn numpy": closed_loop_us(policy, args.cycle, HORIZON),
+            "dnn c": closed_loop_us(compiled, args.cycle, HORIZON),
+        }
+        for solver in args.nmpc_solvers.split(","):
+            loop[f"nmpc {solver}"] = closed_loop_us(NmpcPolicy(vehicle, solver=solver), args.cycle, HORIZON)
+
         decide_us = per_call_us(policy.decide, obs, args.repeats)
+        decide_c_us = per_call_us(compiled.decide, obs, args.repeats)
         network_us = per_call_us(policy.network_u0, xs, args.repeats)
         ctypes_us = per_call_us(lambda b: evaluate(b, out), buffers, args.repeats)
     native_us = min(native)
-    print(f"structure {list(hidden)}, {network.n_inputs} inputs, {network.horizon} outputs, {len(obs)} steps")
-    print(f"  NeuralPolicy.decide      {decide_us:8.2f} us  (goal < 10 us)")
-    print(f"  network u(k), NumPy      {network_us:8.2f} us")
-    print(f"  C through ctypes         {ctypes_us:8.2f} us")
-    print(f"  C native loop            {native_us:8.3f} us  (goal < 1 us)")
+    print(
+        f"structure {network.hidden_layers}, {network.n_inputs} inputs, {network.horizon} outputs "
+        f"({origin}); compiled step: {compiled.compiled}"
+    )
+    print(f"closed loop, {args.cycle} from SOC 0.6 (compute_us median, us):  all steps  traction  fallbacks")
+    for name, (all_us, traction_us, fallbacks) in loop.items():
+        print(f"  {name:24s} {all_us:10.2f} {traction_us:9.2f} {fallbacks:10d}")
+    dnn_c_all, dnn_c_traction, _ = loop["dnn c"]
+    print(
+        f"  numpy / c: {loop['dnn numpy'][0] / dnn_c_all:.1f}x (all steps), "
+        f"{loop['dnn numpy'][1] / dnn_c_traction:.1f}x (traction)"
+    )
+    for name, (all_us, traction_us, _) in loop.items():
+        if name.startswith("nmpc"):
+            print(
+                f"  {name} / dnn c: {all_us / dnn_c_all:.0f}x (all steps), "
+                f"{traction_us / dnn_c_traction:.0f}x (traction)"
+            )
+    print(f"per call, {len(obs)} traction steps of wltc3 (median, us):")
+    print(f"  NeuralPolicy.decide, numpy {decide_us:8.2f}")
+    print(f"  NeuralPolicy.decide, c     {decide_c_us:8.2f}  (goal <= 3 us)")
+    print(f"  network u(k), NumPy        {network_us:8.2f}")
+    print(f"  C through ctypes           {ctypes_us:8.2f}")
+    print(f"  C native loop              {native_us:8.3f}")
     print(
         f"  speed-up of the network, NumPy / C native: {network_us / native_us:.0f}x, "
         f"NumPy / C through ctypes: {network_us / ctypes_us:.1f}x"

@@ -11,7 +11,7 @@ import pytest
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.errors import InputError
 from hevmpc.policies import nmpc_compiled
-from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.base import Decision, Observation, Preview
 from hevmpc.policies.features import paper_features
 from hevmpc.policies.network import minmax_normalisation, random_network
 from hevmpc.policies.neural import BACKEND_ENV, NeuralPolicy
@@ -202,6 +202,18 @@ def test_closed_loop_runs_agree(vehicle, policies) -> None:
     assert described["backend"] == "c" and described["backend_requested"] == "auto"
     assert str(described["compiled"]).startswith(("built:", "cache:"))
     assert numpy_policy.describe()["backend"] == "numpy"
+
+
+def test_decisions_made_in_c_are_decisions(vehicle, policies) -> None:
+    numpy_policy, c_policy = pair(vehicle, policies["all"], ood_margin=3.0)
+    assert c_policy._step is not None and c_policy._step.decisions_in_c
+    obs = next(o for o in drive_observations(vehicle, "udds", 0.6) if o.moving and o.demand_torque_nm > 0)
+    made = c_policy.decide(obs)
+    assert type(made) is Decision and made == Decision(made.u)
+    assert not made.fallback and made.engine_on is None
+    assert abs(made.u - numpy_policy.decide(obs).u) <= TOLERANCE
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.u = 0.5  # type: ignore[misc]
 
 
 def test_a_second_policy_loads_the_cached_library(vehicle, policies) -> None:

@@ -243,7 +243,7 @@ class NeuralPolicy(Policy):
             raise InputError(f"backend {requested!r}: one of {', '.join(BACKENDS)}")
         self.backend_requested = requested
         self._step: CompiledStep | None = None
-        self._step_decide: Callable[[Observation, bytearray], float | int] | None = None
+        self._step_decide: Callable[[Observation, bytearray], Decision | float | int] | None = None
         self.backend = "numpy"
         """The back end in use: ``"c"`` or ``"numpy"``."""
         self.compiled = "not requested"
@@ -357,10 +357,12 @@ class NeuralPolicy(Policy):
         """The network's u(k), or the rule's (a fallback) if a feature is out of range, through the
         safety layer. Braking and standstill: engine only, without the network."""
         step = self._step_decide
-        if step is not None:  # the compiled step: a split, or why there is none
+        if step is not None:  # the compiled step: the network's decision, or why there is none
             result = step(obs, self._c_counts)
+            if result.__class__ is Decision:
+                return result  # type: ignore[return-value]
             if result.__class__ is float:
-                return Decision(result)
+                return Decision(result)  # type: ignore[arg-type]
             if result == IDLE:
                 return _ENGINE_ONLY
             self.fallbacks += 1

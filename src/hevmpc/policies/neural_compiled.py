@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hevmpc.policies.base import Decision
 from hevmpc.policies.features import FeatureExtractor
 from hevmpc.policies.network import Network
 from hevmpc.policies.network_c import header_text, source_text
@@ -184,13 +185,29 @@ def generate_source(network: Network, guards: CompiledGuards, module_name: str) 
 @dataclass(frozen=True)
 class CompiledStep:
     """The loaded extension: ``decide(obs, counts)`` and ``safe_split(u, obs, counts)``; ``counts``
-    is a bytearray of one int64 (the safety layer's projections), the caller's own."""
+    is a bytearray of one int64 (the safety layer's projections), the caller's own. ``decide``
+    returns a ``Decision`` when the split is the network's (a float if ``Decision`` cannot be
+    made in C: ``decisions_in_c``), else ``IDLE``, ``BOX`` or ``DISTANCE``."""
 
-    decide: Callable[[Any, bytearray], float | int]
+    decide: Callable[[Any, bytearray], Decision | float | int]
     safe_split: Callable[[float, Any, bytearray], float]
     path: Path
     origin: str
     """``cache:PATH`` or ``built:PATH``."""
+    decisions_in_c: bool
+    """Whether ``decide`` makes the ``Decision`` itself (``Decision`` is a slotted dataclass without
+    ``__post_init__``: its ``__init__`` only sets the fields, which the C does, 0.4 us less)."""
+
+
+def _decisions_in_c(module: ModuleType) -> bool:
+    """Hand the extension ``Decision``'s slots and a template's values, if it can make them."""
+    slots = getattr(Decision, "__slots__", None)
+    if not slots or hasattr(Decision, "__post_init__") or "u" not in slots:
+        return False
+    template = Decision(0.0)
+    descriptors = tuple(Decision.__dict__[name] for name in slots)
+    module.decisions(Decision, descriptors, tuple(getattr(template, n) for n in slots), slots.index("u"))
+    return True
 
 
 def _load_module(name: str, path: Path) -> ModuleType:
@@ -226,7 +243,8 @@ def load_compiled(network: Network, guards: CompiledGuards) -> tuple[CompiledSte
         path = build_library(source, folder=folder)
         module = _load_module(name, path)
         origin = f"{'cache' if cached else 'built'}:{path}"
-        return CompiledStep(module.decide, module.safe_split, path, origin), origin
+        in_c = _decisions_in_c(module)
+        return CompiledStep(module.decide, module.safe_split, path, origin, in_c), origin
     except (CompileError, OSError, ImportError, subprocess.SubprocessError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         return None, f"{type(exc).__name__}: {first}"
@@ -296,6 +314,70 @@ static PyObject *scalar_keys[N_SCALARS];
 static PyObject *field_keys[N_FIELDS];
 static PyObject *key_moving;
 static PyObject *key_preview;
+
+/* set by decisions(): the Decision type, its slots' descriptors and a template's values (u's
+ * replaced); while unset, decide returns the split as a float */
+#define MAX_SLOTS 8
+static PyTypeObject *decision_type;
+static PyObject *decision_slots[MAX_SLOTS];
+static PyObject *decision_values[MAX_SLOTS];
+static Py_ssize_t decision_n_slots, decision_u_slot;
+
+/* The Decision of split u: the template's values but u, set slot by slot as the frozen
+ * dataclass's own __init__ does (object.__setattr__), without its Python frame. */
+static PyObject *new_decision(double u)
+{{
+    PyObject *decision, *value;
+    Py_ssize_t i;
+    value = PyFloat_FromDouble(u);
+    if (value == NULL || decision_type == NULL) return value;
+    decision = decision_type->tp_alloc(decision_type, 0);
+    if (decision == NULL) goto fail;
+    for (i = 0; i < decision_n_slots; ++i) {{
+        PyObject *slot = decision_slots[i];
+        PyObject *field = i == decision_u_slot ? value : decision_values[i];
+        if (Py_TYPE(slot)->tp_descr_set(slot, decision, field) != 0) {{
+            Py_DECREF(decision);
+            goto fail;
+        }}
+    }}
+    Py_DECREF(value);
+    return decision;
+fail:
+    Py_DECREF(value);
+    return NULL;
+}}
+
+/* decisions(type, slots, values, u_slot): decide returns instances of type from now on */
+static PyObject *step_decisions(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{{
+    Py_ssize_t i, n;
+    (void)self;
+    if (nargs != 4 || !PyType_Check(args[0]) || !PyTuple_Check(args[1]) || !PyTuple_Check(args[2])) {{
+        PyErr_SetString(PyExc_TypeError, "decisions(type, slots, values, u_slot)");
+        return NULL;
+    }}
+    n = PyTuple_GET_SIZE(args[1]);
+    if (n > MAX_SLOTS || PyTuple_GET_SIZE(args[2]) != n) {{
+        PyErr_SetString(PyExc_ValueError, "decisions: one value per slot, at most 8");
+        return NULL;
+    }}
+    for (i = 0; i < n; ++i) {{
+        if (Py_TYPE(PyTuple_GET_ITEM(args[1], i))->tp_descr_set == NULL) {{
+            PyErr_SetString(PyExc_TypeError, "decisions: a slot is not a settable descriptor");
+            return NULL;
+        }}
+    }}
+    decision_u_slot = PyLong_AsSsize_t(args[3]);
+    if (decision_u_slot == -1 && PyErr_Occurred()) return NULL;
+    for (i = 0; i < n; ++i) {{
+        Py_XSETREF(decision_slots[i], Py_NewRef(PyTuple_GET_ITEM(args[1], i)));
+        Py_XSETREF(decision_values[i], Py_NewRef(PyTuple_GET_ITEM(args[2], i)));
+    }}
+    decision_n_slots = n;
+    Py_XSETREF(decision_type, (PyTypeObject *)Py_NewRef(args[0]));
+    Py_RETURN_NONE;
+}}
 
 static double py_max(double a, double b) {{ return b > a ? b : a; }}
 static double py_min(double a, double b) {{ return b < a ? b : a; }}
@@ -467,7 +549,8 @@ static long long *counts_of(PyObject *counts)
     return (long long *)PyByteArray_AS_STRING(counts);
 }}
 
-/* decide(obs, counts): the safe split of the network's u(k), or IDLE / BOX / DISTANCE (an int) */
+/* decide(obs, counts): the Decision of the network's u(k) through the safety layer (its split as a
+ * float while decisions() was not called), or IDLE / BOX / DISTANCE (an int) */
 static PyObject *step_decide(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {{
     double s[N_SCALARS], x[HEVMPC_POLICY_N_IN], sequence[HEVMPC_POLICY_N_OUT];
@@ -491,7 +574,7 @@ static PyObject *step_decide(PyObject *self, PyObject *const *args, Py_ssize_t n
     memcpy(&count, projections, sizeof count);
     sequence[0] = safe_split(sequence[0], s, &count);
     memcpy(projections, &count, sizeof count);
-    return PyFloat_FromDouble(sequence[0]);
+    return new_decision(sequence[0]);
 }}
 
 /* safe_split(u, obs, counts): NeuralPolicy.safe_split */
@@ -519,6 +602,8 @@ static PyObject *step_safe_split(PyObject *self, PyObject *const *args, Py_ssize
 }}
 
 static PyMethodDef methods[] = {{
+    {{"decisions", (PyCFunction)(void (*)(void))step_decisions, METH_FASTCALL,
+      "decisions(type, slots, values, u_slot)"}},
     {{"decide", (PyCFunction)(void (*)(void))step_decide, METH_FASTCALL, "decide(obs, counts)"}},
     {{"safe_split", (PyCFunction)(void (*)(void))step_safe_split, METH_FASTCALL,
       "safe_split(u, obs, counts)"}},
