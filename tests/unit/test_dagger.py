@@ -212,3 +212,16 @@ def test_expert_is_the_vehicle_of_the_data(data_dir):
     expert = dagger_expert(load_dataset(data_dir), None, None)
     assert isinstance(expert, Expert) and expert.vehicle.content_hash == Vehicle.default().content_hash
     assert expert.horizon == HORIZON
+
+
+def test_first_action_weight_scales_u0_s_normalisation_only(data_dir, tmp_path):
+    base = tiny(0)
+    heavy = base.model_copy(
+        update={"training": base.training.model_copy(update={"first_action_weight": 9.0})}
+    )
+    train_policy(data_dir, tmp_path / "plain", config=base)
+    train_policy(data_dir, tmp_path / "heavy", config=heavy)
+    plain, weighted = weights(tmp_path / "plain"), weights(tmp_path / "heavy")
+    np.testing.assert_allclose(weighted["y_gain"][0], 3.0 * plain["y_gain"][0])
+    np.testing.assert_array_equal(weighted["y_gain"][1:], plain["y_gain"][1:])
+    np.testing.assert_array_equal(weighted["y_center"], plain["y_center"])

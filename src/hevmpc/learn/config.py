@@ -104,6 +104,10 @@ class TrainingSettings(_Frozen):
     threads: int = Field(ge=1)
     """torch intra-op threads while training (restored afterwards). The matrices are small: on a
     busy 2-core machine one thread ran 20x faster than two, whose workers spin and contend."""
+    first_action_weight: float = Field(default=1.0, gt=0.0)
+    """Weight of u(k), the only output the closed loop applies, in the training loss (the others
+    weigh 1): its normalised target is scaled by sqrt(weight), which the stored normalisation
+    undoes, so the network and its format are unchanged (docs/learn.md, DAgger and accuracy)."""
     lm: LmSettings
     adam: AdamSettings
 

@@ -381,6 +381,9 @@ def _train_network(
     x_train, y_train = dataset.subset(train_rows)
     x_center, x_gain = minmax_normalisation(x_train)
     y_center, y_gain = minmax_normalisation(y_train)
+    if config.training.first_action_weight != 1.0:  # u(k)'s error weighs this much more in the MSE
+        y_gain = y_gain.copy()
+        y_gain[0] *= np.sqrt(config.training.first_action_weight)
 
     def normalise(rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
         x, y = dataset.subset(rows)
