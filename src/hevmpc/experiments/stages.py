@@ -138,6 +138,10 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     detector = f"[policy]\nood = {json.dumps(c.ood)}\n"
     settings = ctx.out_dir / "train_settings.toml"
     settings.write_text(detector)
+    # DAgger (default_train.toml [dagger]) rolls out on the trained drives; rounds resume from the scratch
+    scratch = ctx.work_dir or ctx.out_dir / ".work"
+    log = None if ctx.quiet else ctx.log
+    dagger: dict[str, Any] = {"drives": ctx.inputs["drives"] / DRIVES_DIR, "log": log}
     policy = train_policy(
         ctx.inputs["collect"] / DATASET_DIR,
         ctx.out_dir / POLICY_DIR,
@@ -146,8 +150,12 @@ def _train(ctx: StageContext) -> dict[str, Any]:
         seed=c.seed,
         features=c.features,
         progress=progress_enabled(ctx.quiet),
+        work_dir=scratch / f"dagger_seed{c.seed}",
+        **dagger,
     )
     summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
+    if "dagger" in policy:
+        summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
     chosen = policy["hyperparameters"]["chosen_neurons"]
     for seed in ctx.config.ablation.dnn_seeds:
         fixed = ctx.out_dir / f"structure_seed{seed}.toml"
@@ -160,6 +168,8 @@ def _train(ctx: StageContext) -> dict[str, Any]:
             seed=seed,
             features=c.features,
             progress=progress_enabled(ctx.quiet),
+            work_dir=scratch / f"dagger_seed{seed}",
+            **dagger,
         )
         summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
     return summary
@@ -358,7 +368,7 @@ def study_stages(config: StudyConfig) -> list[Stage]:
         stages.append(
             Stage(
                 "train",
-                ("collect",),
+                ("collect", "drives"),
                 lambda c: {**c.train.model_dump(), "dnn_seeds": c.ablation.dnn_seeds},
                 _train,
                 "network training",
