@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -214,6 +215,18 @@ def test_decisions_made_in_c_are_decisions(vehicle, policies) -> None:
     assert abs(made.u - numpy_policy.decide(obs).u) <= TOLERANCE
     with pytest.raises(dataclasses.FrozenInstanceError):
         made.u = 0.5  # type: ignore[misc]
+
+
+def test_a_pickled_policy_loads_its_step_again(vehicle, policies) -> None:
+    numpy_policy, c_policy = pair(vehicle, policies["all"])
+    observations = list(drive_observations(vehicle, "udds", 0.45))
+    assert_same_decisions(numpy_policy, c_policy, observations[:300])
+    data = pickle.dumps(c_policy)
+    assert b"_hevmpc_dnn_" not in data  # the extension module is not pickled by name
+    restored = pickle.loads(data)
+    assert restored.backend == "c" and restored.fallbacks == c_policy.fallbacks
+    assert restored.projections == c_policy.projections
+    assert_same_decisions(numpy_policy, restored, observations[300:])
 
 
 def test_a_second_policy_loads_the_cached_library(vehicle, policies) -> None:

@@ -267,6 +267,18 @@ class NeuralPolicy(Policy):
         self.backend = "c"
         self._step, self._step_decide = step, step.decide
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickles without the compiled step (an extension module another process cannot import
+        by name); unpickling loads it again (from the cache)."""
+        state = self.__dict__.copy()
+        state["_step"] = state["_step_decide"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """Restore the state and the back end as requested."""
+        self.__dict__.update(state)
+        self._build_backend(self.backend_requested)
+
     # -- safety layer ----------------------------------------------------------------------------
 
     def _build_battery_model(self) -> None:
