@@ -181,7 +181,7 @@ def test_stage_data_bounds_and_regeneration(steps):
     row = {name: stage.parameters[i] for i, name in enumerate(STAGE_PARAMETERS)}
     assert np.allclose(row["drive_torque_nm"], np.where(drive, td, 0.0))
     assert np.allclose(
-        row["regen_torque_nm"], np.where(drive, 0.0, np.maximum(td, -w["motor_max_generator_torque_nm"]))
+        row["motor_only_torque_nm"], np.where(drive, 0.0, np.maximum(td, -w["motor_max_generator_torque_nm"]))
     )
     ub = np.minimum(1.0, w["engine_max_torque_nm"] / np.where(drive, td, 1.0))
     lb = np.maximum(0.0, 1.0 - w["motor_max_torque_nm"] / np.where(drive, td, 1.0))

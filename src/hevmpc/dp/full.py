@@ -478,6 +478,23 @@ class FullDpProblem:
         )
 
 
+def full_costate_along(problem: FullDpProblem, result: FullDpResult) -> FloatArray:
+    """dJ_k/dSOC of each step at the optimum's SOC and engine state before the step (NaN where
+    J is not finite around it): the full operation's co-state, as ``costate_along`` is the
+    paper's."""
+    j = np.where(result.cost_to_go_g[:-1] < FEASIBLE_BELOW_G, result.cost_to_go_g[:-1], np.nan)
+    grid = result.soc_grid
+    out = np.full(problem.n_steps, np.nan)
+    state = OFF
+    for k in range(problem.n_steps):
+        row = np.gradient(j[k, state], grid)
+        finite = np.isfinite(row)
+        if finite.sum() >= 2 and grid[finite][0] <= result.soc[k] <= grid[finite][-1]:
+            out[k] = float(np.interp(result.soc[k], grid[finite], row[finite]))
+        state = problem.next_state(state, bool(result.engine_on[k]))
+    return out
+
+
 def solve_full_dp(
     vehicle: Vehicle,
     cycle: Cycle,

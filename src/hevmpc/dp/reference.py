@@ -66,7 +66,8 @@ FULL_REFERENCE_PENALTY = 10.0
 """Full operation: the final SOC is held by a steep penalty instead of the hard condition. The
 full DP has no boundary line, so a hard target is kept conservatively by one grid cell per step
 and overshoots it (UDDS, target 0.599 at 401 points: ends at 0.6053, +1.2 % fuel); x10 ends
-within 0.002 of it (docs/dp.md, "Full operation")."""
+within 0.002 of it (docs/dp.md, "Full operation"), and moving the penalty's target by the miss
+brings its own final SOC within ``FULL_TARGET_TOLERANCE`` of the run's (``_solve_to``)."""
 
 
 def reference_settings(settings: DpSettings | None = None, vehicle: Vehicle | None = None) -> DpSettings:
@@ -153,7 +154,7 @@ def dp_references(
             continue
         problem = problem or _problem(vehicle, cycle, s)
         try:
-            result = problem.solve(soc0, soc_target=target)
+            result = _solve_to(problem, soc0, target)
         except (DpInfeasibleError, FullDpInfeasibleError):
             out.append(None)
             continue
@@ -169,6 +170,36 @@ def dp_references(
             _write_cache(key, reference)
         out.append(reference)
     return out
+
+
+FULL_TARGET_TOLERANCE = 2e-4
+"""Full operation: how close the reference's own final SOC must come to the run's (the penalty's
+target is moved until it does, at most ``FULL_TARGET_ITERATIONS`` times)."""
+FULL_TARGET_ITERATIONS = 4
+
+
+def _solve_to(problem: DpProblem | FullDpProblem, soc0: float, target: float) -> Any:
+    """The DP from ``soc0`` ending at ``target``. In full operation the penalty's target is moved
+    by the miss until the DP's own final SOC is within ``FULL_TARGET_TOLERANCE`` of ``target``
+    (the miss shifts nearly one to one): the result nearest it."""
+    result = problem.solve(soc0, soc_target=target)
+    if isinstance(problem, DpProblem):
+        return result
+    b = problem.vehicle.params.battery
+    aim = target
+    for _ in range(FULL_TARGET_ITERATIONS):
+        miss = result.soc_final - target
+        if abs(miss) <= FULL_TARGET_TOLERANCE:
+            break
+        aim = min(max(aim - miss, b.soc_lower), b.soc_upper)
+        try:
+            again = problem.solve(soc0, soc_target=aim)
+        except FullDpInfeasibleError:
+            break
+        if abs(again.soc_final - target) >= abs(miss):
+            break
+        result = again
+    return result
 
 
 def _problem(vehicle: Vehicle, cycle: Cycle, settings: DpSettings) -> DpProblem | FullDpProblem:

@@ -18,6 +18,7 @@ import numpy as np
 
 from hevmpc import __version__
 from hevmpc.cycles.cycle import Cycle
+from hevmpc.dp.full import FullDpProblem, full_costate_along
 from hevmpc.dp.lambda_fit import (
     LambdaFit,
     LambdaProfile,
@@ -190,9 +191,15 @@ def costate_lambda(
     ref = vehicle.params.battery.soc_reference if soc_ref is None else float(soc_ref)
     medians: dict[str, float] = {}
     table: dict[str, Any] = {}
+    full = vehicle.params.operation.mode == "full"
     for cycle in cycles:
-        result = DpProblem(vehicle, cycle, s).solve(ref)
-        costate = costate_along(result)
+        if full:  # the full operation's DP: SOC x engine state
+            problem = FullDpProblem(vehicle, cycle, s)
+            result: Any = problem.solve(ref)
+            costate = full_costate_along(problem, result)
+        else:
+            result = DpProblem(vehicle, cycle, s).solve(ref)
+            costate = costate_along(result)
         costate = costate[np.isfinite(costate)]
         if costate.size == 0:
             raise ValueError(f"cycle {cycle.name!r}: no step with a finite co-state along the DP optimum")
@@ -207,6 +214,7 @@ def costate_lambda(
         "vehicle": vehicle.params.name,
         VEHICLE_KEY: vehicle.content_hash,
         "drives": len(cycles),
+        "operation": vehicle.params.operation.mode,
         "soc_points": s.soc_points,
         "split_points": s.split_points,
         "final_soc_method": s.final_soc_method,

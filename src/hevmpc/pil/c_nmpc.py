@@ -50,7 +50,7 @@ PORTED_STAGE_PARAMETERS = (
     "drive_torque_nm",
     "engine_speed_radps",
     "motor_speed_radps",
-    "regen_torque_nm",
+    "motor_only_torque_nm",
     "driving",
     "moving",
     "braking",

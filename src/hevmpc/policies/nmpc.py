@@ -19,6 +19,12 @@ made for another vehicle is refused (``allow_other_vehicle`` overrides); ``hevmp
 derives one for a vehicle that has none (``hevmpc.dp.study.vehicle_lambda``, cached) and says so.
 The NMPC never fits lambda on the cycle it drives.
 
+In full-hybrid operation (``operation.mode = "full"``) the engine state over the horizon is
+chosen among a few schedules (``hevmpc.policies.nmpc_full``): each of the cheapest ones is the NLP
+above with that engine state, and the cheapest with its starts' and idling fuel wins; the policy
+asks for its first engine state and split (``Decision.engine_on``), and at standstill the engine is
+off without a solve.
+
 Faults never stop the loop: a solve counts only if the solver reports success and the answer is
 finite, within bounds and in time. Otherwise the step falls back (``Decision.fallback``) to the
 shifted previous plan if it is still feasible, else to the rule-based split.
@@ -38,6 +44,7 @@ from hevmpc.errors import InputError
 from hevmpc.interrupts import signals_deferred
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
+from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch, admissible_starts
 from hevmpc.policies.nmpc_problem import FloatArray, NmpcProblem, StageData
 from hevmpc.policies.nmpc_settings import NmpcSettings, SolverName, default_nmpc_settings
 from hevmpc.policies.nmpc_solver import Guess, NmpcSolution, NmpcSolver
@@ -121,6 +128,10 @@ class NmpcStep:
     """``nmpc``, ``shifted-plan`` or ``rule``."""
     solution: NmpcSolution | None
     """The solve's answer (None when the input was not finite and no solve was made)."""
+    engine_on: bool | None = None
+    """Full operation: the engine state asked for (None in the paper's)."""
+    schedules: int = 0
+    """Full operation: engine-state schedules whose NLP was solved this step."""
 
 
 class NmpcPolicy(Policy):
@@ -159,6 +170,18 @@ class NmpcPolicy(Policy):
             smooth=self.settings.smooth_model,
         )
         self.solver = NmpcSolver(self.problem, self.settings, solver)
+        self._search = (
+            ScheduleSearch(
+                vehicle,
+                self.problem.model,
+                lam,
+                self.settings.full.engine_torque_points,
+                self.settings.full.switches,
+                self.settings.full.end_off_start_share,
+            )
+            if self.problem.full
+            else None
+        )
         self._rule = RulePolicy(vehicle)
         self._tol = self.settings.acceptance_tolerance
         self.reset()
@@ -178,6 +201,8 @@ class NmpcPolicy(Policy):
         self._plan: NmpcSolution | None = None
         self._plan_age = 0
         self._guess: Guess | None = None
+        self._schedule: np.ndarray | None = None
+        """Full operation: the engine state of the kept plan (shifted with it)."""
         self.fallback_reasons: Counter[str] = Counter()
         """Fallback steps of the current drive, by reason."""
         self.solver.rescues.clear()
@@ -186,10 +211,13 @@ class NmpcPolicy(Policy):
     def decide(self, obs: Observation) -> Decision:
         """The split of ``step``: the NMPC's u(0), or a fallback's (the shifted plan, else the rule)."""
         step = self.step(obs)
-        return Decision(step.u, step.fallback)
+        return Decision(step.u, step.fallback, step.engine_on)
 
     def step(self, obs: Observation) -> NmpcStep:
         """Solve at ``obs``, apply u(0) or fall back; keep the plan."""
+        if self._search is not None:
+            self.last_step = self._step_full(obs, self._search)
+            return self.last_step
         stage = StageData.from_preview(obs.preview, self.problem.horizon, self.settings.min_split_interval)
         soc = obs.soc
         if not (math.isfinite(soc) and stage.finite):
@@ -204,6 +232,97 @@ class NmpcPolicy(Policy):
                 result = self._fall_back(obs, stage, solution.status, solution)
         self.last_step = result
         return result
+
+    # -- full operation --------------------------------------------------------------------------
+
+    def _step_full(self, obs: Observation, search: ScheduleSearch) -> NmpcStep:
+        """``step`` in full operation: the cheapest engine-state schedule and its plan."""
+        n = self.problem.horizon
+        if not obs.moving:  # the engine stops with the car: nothing to decide
+            self._age_plan()
+            return NmpcStep(0.0, False, "ok", "standstill", None, False)
+        soc = obs.soc
+        if not (math.isfinite(soc) and np.isfinite(obs.preview.demand_torque_nm).all()):
+            return self._fall_back_full(obs, search, "non-finite-input", None)
+        schedules = search.schedules(obs)
+        if not schedules:
+            return self._fall_back_full(obs, search, "no-admissible-schedule", None)
+        m = self.settings.full.candidates
+        best: tuple[float, Schedule, NmpcSolution] | None = None
+        failed: NmpcSolution | None = None
+        tried = 0
+        for schedule in schedules[:m] if m else schedules:
+            stage = StageData.for_schedule(
+                obs.preview, n, self.settings.min_split_interval, schedule.engine_on
+            )
+            if not stage.finite:
+                continue
+            guess, reseed = self._guess_for(schedule.engine_on)
+            solution = self.solver.solve(soc, stage, guess, reseed)
+            tried += 1
+            if not solution.accepted:
+                failed = solution
+                continue
+            total = solution.objective_g + search.outside_cost_g(schedule)
+            if best is None or total < best[0]:
+                best = (total, schedule, solution)
+        if best is None:
+            reason = failed.status if failed is not None else "non-finite-input"
+            return self._fall_back_full(obs, search, reason, failed)
+        _, schedule, solution = best
+        self._plan, self._plan_age, self._schedule = solution, 0, schedule.engine_on
+        self._guess = self.solver.warm_start(solution)
+        return NmpcStep(
+            float(solution.u[0]), False, "ok", "nmpc", solution, bool(schedule.engine_on[0]), tried
+        )
+
+    def _guess_for(self, engine_on: np.ndarray) -> tuple[Guess | None, tuple[int, ...]]:
+        """The warm start for a schedule: the kept plan shifted; where the engine state differs
+        from the plan's, no multipliers and a fresh seed of those stages."""
+        if self._guess is None or self._schedule is None:
+            return None, ()
+        guessed = np.concatenate([self._schedule[1:], self._schedule[-1:]])  # the guess is one step on
+        differs = np.flatnonzero(engine_on != guessed)
+        if differs.size == 0:
+            return self._guess, ()
+        primal = self._guess[0]
+        return (primal, self.solver._zero_lam_x, self.solver._zero_lam_g), tuple(int(k) for k in differs)
+
+    def _age_plan(self) -> None:
+        """A step passes without a solve: the kept plan and its warm start move on by one."""
+        if self._plan is not None:
+            self._plan_age += 1
+        if self._guess is not None:
+            self._guess = self.solver.shift(*self._guess)
+        if self._schedule is not None:
+            self._schedule = np.concatenate([self._schedule[1:], self._schedule[-1:]])
+
+    def _fall_back_full(
+        self, obs: Observation, search: ScheduleSearch, reason: str, solution: NmpcSolution | None
+    ) -> NmpcStep:
+        """The shifted plan with its engine state if the plant would accept it, else the rule."""
+        self.fallback_reasons[reason] += 1
+        n = self.problem.horizon
+        if self._plan is not None and self._schedule is not None and math.isfinite(obs.soc):
+            shifted = np.concatenate([self._schedule[1:], np.zeros(1, dtype=bool)])
+            pv = obs.preview
+            moving = pv.moving.astype(bool)
+            driving = moving & (pv.demand_torque_nm > 0)
+            off_ok = driving & (pv.demand_torque_nm <= pv.motor_max_torque_nm)
+            on_now = obs.engine_on_time_s > 0.0
+            hold = search.hold_steps(obs.engine_on_time_s)
+            eff = shifted & moving
+            admissible = admissible_starts(eff, on_now, hold, search.min_on_steps, moving, driving, off_ok)
+            if admissible is not None:
+                stage = StageData.for_schedule(pv, n, self.settings.min_split_interval, eff)
+                plan_u = self._shifted_plan(obs.soc, stage) if stage.finite else None
+                if plan_u is not None:
+                    self._age_plan()
+                    return NmpcStep(float(plan_u[0]), True, reason, "shifted-plan", solution, bool(eff[0]))
+        self._plan, self._guess, self._schedule = None, None, None
+        d = self._rule.decide(obs)
+        u = d.u if math.isfinite(d.u) else ENGINE_ONLY
+        return NmpcStep(u, True, reason, "rule", solution, d.engine_on)
 
     def _fall_back(
         self, obs: Observation, stage: StageData, reason: str, solution: NmpcSolution | None

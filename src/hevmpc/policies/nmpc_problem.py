@@ -16,6 +16,14 @@ Per step k of the horizon, with the preview's demand Td, shaft speeds we, wm and
   hands the rest to the friction brakes); u has no effect and is pinned to 0;
 - standstill: no fuel, no battery power, u pinned to 0.
 
+In full-hybrid operation (``NmpcProblem.full``, ``hevmpc.policies.nmpc_full``) the engine state of
+each step is given (an engine-state schedule, enumerated outside the NLP), and the same rows
+express it: a traction step with the engine off is written as ``driving`` 0 and its whole demand
+in ``motor_only_torque_nm`` (no fuel, the motor alone, u pinned); with the engine on, u's bounds
+reach past 1 (load-point shifting) up to the motor's generating limit. The SOC upper bound is
+then a bound of the NLP (charging is no longer capped by the model), and the accessory load adds
+to the battery power of every step.
+
 Battery power Pb = Pb(Tm, wm) (Eq. 2) <= P_max, SOC(k+1) = f(SOC(k), Pb) (Eq. 3), and the stage
 cost is fuel [g] + lambda(SOC(k)) (SOC(k+1) - SOC(k)) (Eq. 4 with Eq. 7's lambda). The model
 functions come from ``vehicle.control_model`` or ``hevmpc.vehicle.smooth_model.smooth_model(vehicle)``,
@@ -45,7 +53,7 @@ STAGE_PARAMETERS: tuple[str, ...] = (
     "drive_torque_nm",
     "engine_speed_radps",
     "motor_speed_radps",
-    "regen_torque_nm",
+    "motor_only_torque_nm",
     "driving",
     "moving",
     "braking",
@@ -92,6 +100,10 @@ class NmpcProblem:
     """Soft or hard SOC bounds, and the penalty of the soft ones."""
     idle_split_weight_g: float
     """g per unit u^2 where u has no effect (braking, standstill): pins the plan's u to 0."""
+    full: bool = False
+    """Full-hybrid operation: each solve is for a given engine-state schedule (module docstring)."""
+    accessory_w: float = 0.0
+    """Accessory load on the battery, W, every step (full operation; 0 in the paper's)."""
 
     @classmethod
     def for_vehicle(
@@ -109,6 +121,7 @@ class NmpcProblem:
         if horizon < 1:
             raise ValueError(f"NMPC horizon must be at least 1, got {horizon}")
         battery = vehicle.params.battery
+        operation = vehicle.params.operation
         return cls(
             horizon=horizon,
             sample_time_s=vehicle.sample_time_s,
@@ -120,6 +133,8 @@ class NmpcProblem:
             power_limit_w=battery.power_limit_w,
             soc_bounds=soc_bounds,
             idle_split_weight_g=idle_split_weight_g,
+            full=operation.mode == "full",
+            accessory_w=float(operation.accessory_load_w),
         )
 
     @property
@@ -134,11 +149,13 @@ class NmpcProblem:
         soc = ca.SX.sym("soc")
         u = ca.SX.sym("u")
         p = ca.SX.sym("p", len(STAGE_PARAMETERS))
-        td, we, wm, t_regen, driving, moving, braking = (p[i] for i in range(len(STAGE_PARAMETERS)))
+        td, we, wm, t_motor, driving, moving, braking = (p[i] for i in range(len(STAGE_PARAMETERS)))
         engine_torque = u * td
-        motor_torque = (1 - u) * td + t_regen
+        motor_torque = (1 - u) * td + t_motor
         fuel_g = driving * m.fuel_rate_gps(engine_torque, we) * self.sample_time_s
         power = ca.fmax(moving * m.battery_power_w(motor_torque, wm), -self.power_limit_w)
+        if self.accessory_w:
+            power = power + self.accessory_w
         soc_next = m.soc_next(soc, power)
         # the plant caps regeneration at the SOC upper bound (friction brakes take the rest)
         soc_next = ca.if_else(braking > 0, ca.fmin(soc_next, self.soc_upper), soc_next)
@@ -167,6 +184,8 @@ class NmpcProblem:
             "power_limit_w": self.power_limit_w,
             "soc_bounds": self.soc_bounds.model_dump(),
             "idle_split_weight_g": self.idle_split_weight_g,
+            "operation": "full" if self.full else "paper",
+            "accessory_w": self.accessory_w,
             "lambda": asdict(self.equivalence_factor),
         }
 
@@ -216,3 +235,28 @@ class StageData:
         u_lower = np.minimum(u_lower, np.maximum(u_upper - min_interval, 0.0))
         finite = bool(np.isfinite(p.sum() + u_lower.sum() + u_upper.sum()))
         return cls(p, u_lower, u_upper, driving, finite)
+
+    @classmethod
+    def for_schedule(
+        cls, preview: Preview, horizon: int, min_interval: float, engine_on: NDArray[np.bool_]
+    ) -> StageData:
+        """``from_preview`` in full-hybrid operation for the engine-state schedule ``engine_on``
+        (one flag per step of the horizon): a traction step with the engine off drives on the
+        motor alone (its demand in ``motor_only_torque_nm``, u pinned); with the engine on, u runs
+        from max(0, 1 - Tm_max/Td) to min(Te_max, Td + Tgen)/Td, past 1 when the engine charges."""
+        stage = cls.from_preview(preview, horizon, min_interval)
+        p = stage.parameters.copy()
+        td = preview.demand_torque_nm
+        driving = stage.driving
+        on = driving & engine_on
+        off = driving & ~engine_on
+        p[0] = td * on
+        p[3] = np.where(off, td, p[3])
+        p[4] = on
+        inverse_td = 1.0 / np.where(on, td, 1.0)
+        top = np.minimum(preview.engine_max_torque_nm, td + preview.motor_max_generator_torque_nm)
+        u_upper = np.where(on, top * inverse_td, 1.0)
+        u_lower = np.where(on, np.maximum(0.0, 1.0 - preview.motor_max_torque_nm * inverse_td), 0.0)
+        u_lower = np.minimum(u_lower, np.maximum(u_upper - min_interval, 0.0))
+        finite = bool(np.isfinite(p.sum() + u_lower.sum() + u_upper.sum()))
+        return cls(p, u_lower, u_upper, on, finite)

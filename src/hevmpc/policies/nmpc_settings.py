@@ -104,6 +104,22 @@ class SqpSettings(_Frozen):
     of both still counts against ``max_solve_time_s``."""
 
 
+class FullOperationSettings(_Frozen):
+    """``[full]``: the engine-state schedules of full-hybrid operation (``hevmpc.policies.nmpc_full``)."""
+
+    candidates: int = Field(ge=0)
+    """NLPs solved per step: the cheapest schedules by the screening (0: every schedule, the
+    exact enumeration)."""
+    engine_torque_points: int = Field(ge=2)
+    """Engine torques per step on which the screening prices the engine on."""
+    end_off_start_share: float = Field(ge=0)
+    """Share of a start's fuel a schedule pays when it ends with the engine off while the car
+    still drives (the start it leaves to the steps beyond the horizon)."""
+    switches: int = Field(ge=1, le=2)
+    """Engine-state switches a schedule may make over the horizon (1: one start or one stop;
+    2: also a run of the other state in between)."""
+
+
 class NmpcSettings(_Frozen):
     """The NMPC's settings (``default_nmpc.toml``)."""
 
@@ -136,6 +152,7 @@ class NmpcSettings(_Frozen):
     ipopt: IpoptSettings
     fatrop: FatropSettings
     sqp: SqpSettings
+    full: FullOperationSettings
 
 
 def _load(text: str, source: str) -> NmpcSettings:

@@ -284,6 +284,8 @@ class NmpcSolver:
             cost, soc_next, power = cost_dm.full().ravel(), soc_dm.full().ravel(), power_dm.full().ravel()
         if stage.driving[k]:
             bad = power > p.power_limit_w
+            if p.full:
+                bad |= soc_next > p.soc_upper
             if not p.soft:
                 bad |= soc_next < p.soc_lower + p.soc_bounds.lower_backoff
             best = int(np.argmin(np.where(bad | ~np.isfinite(cost), np.inf, cost)))
@@ -302,8 +304,9 @@ class NmpcSolver:
         soc_floor = p.soc_lower + sb.lower_backoff
         lbx[0::STRIDE] = soc_floor - (sb.max_violation if p.soft else 0.0)
         # SOC rises only by regeneration, which the model caps at soc_upper as the plant does: the
-        # upper bound holds by construction, and the margin keeps a capped state off its bound
-        ubx[0::STRIDE] = p.soc_upper + sb.max_violation
+        # upper bound holds by construction, and the margin keeps a capped state off its bound; in full
+        # operation the engine can charge past it: there it is a bound of the NLP
+        ubx[0::STRIDE] = p.soc_upper + (0.0 if p.full else sb.max_violation)
         lbg = np.tile([0.0, -np.inf], n)
         ubg = np.tile([0.0, 1.0], n)
         return lbx, ubx, lbg, ubg
@@ -417,13 +420,22 @@ class NmpcSolver:
             np.concatenate([lam_g[r:], lam_g[-r:]]),
         )
 
-    def solve(self, soc0: float, stage: StageData, guess: Guess | None = None) -> NmpcSolution:
-        """The plan from ``soc0`` over ``stage``, from ``guess`` (a cold start if None)."""
+    def solve(
+        self,
+        soc0: float,
+        stage: StageData,
+        guess: Guess | None = None,
+        reseed: tuple[int, ...] = (),
+    ) -> NmpcSolution:
+        """The plan from ``soc0`` over ``stage``, from ``guess`` (a cold start if None); with a
+        guess, the seed also re-guesses the stages ``reseed`` (besides the last)."""
         # CasADi would swallow a Ctrl-C raised inside it: it waits for the end of the solve
         with signals_deferred():
-            return self._solve(soc0, stage, guess)
+            return self._solve(soc0, stage, guess, reseed)
 
-    def _solve(self, soc0: float, stage: StageData, guess: Guess | None) -> NmpcSolution:
+    def _solve(
+        self, soc0: float, stage: StageData, guess: Guess | None, reseed: tuple[int, ...] = ()
+    ) -> NmpcSolution:
         s = STRIDE
         lbx = self._lbx.copy()
         ubx = self._ubx.copy()
@@ -436,7 +448,7 @@ class NmpcSolver:
             seeded: range | tuple[int, ...] = range(self._n)
         else:
             w0, lam_x0, lam_g0 = guess
-            seeded = (self._n - 1,)
+            seeded = (*reseed, self._n - 1)
         w0 = np.clip(w0, lbx, ubx)
         if self._seed is not None and stage.finite:
             w0[0] = soc0
