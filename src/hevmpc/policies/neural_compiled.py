@@ -5,15 +5,16 @@ a CPython extension generated here per policy: from the ``Observation`` object i
 scalars and the preview rows it needs (attributes and the buffer protocol, as the NumPy path's
 ``FeatureExtractor`` does), applies the box guard and, with the Mahalanobis detector, the
 distance guard, evaluates the exported network (``hevmpc.policies.network_c``, the code of
-``hevmpc export --format c``) and the safety layer. A step the guards refuse comes back as its
-cause; the rule decides it in Python, and this module's ``safe_split`` clamps it.
+``hevmpc export --format c``) and the safety layer, and returns the ``Decision`` (made in C as
+the frozen dataclass's ``__init__`` makes it, field by field). A step the guards refuse comes
+back as its cause; the rule decides it in Python, and this module's ``safe_split`` clamps it.
 
 The C is the NumPy policy's arithmetic operation by operation (the safety layer as in the PIL's
 port, ``hevmpc/pil/c/pil_strategy_dnn.c``), so the decisions agree to rounding: the network's
-last few ulp (the export evaluates the unfolded form, and here its ``tanh`` is bound to one by
-``exp``, twice as fast as glibc's, a few ulp from it) and, through them, the safety layer's
-bisection (1e-12); ``tests/unit/test_neural_compiled.py`` checks 1e-12 on random and real
-observations, out-of-range, clamped and NaN ones included.
+last few ulp (the export evaluates the unfolded form in four partial sums a row, and here its
+``tanh`` is bound to one by ``exp``, twice as fast as glibc's, a few ulp from it) and, through
+them, the safety layer's bisection (1e-12); ``tests/unit/test_neural_compiled.py`` checks 1e-12
+on random and real observations, out-of-range, clamped and NaN ones included.
 
 Build and cache are the compiled NMPC's (``hevmpc.policies.nmpc_compiled``: ``build_library``,
 ``library_key``, the same flags): ``$HEVMPC_CACHE_DIR/dnn-c/<sha256>.so``, keyed by the generated
