@@ -42,7 +42,14 @@ WINDOW_FIELDS = (
 
 
 def _ranges(features: list[str], soc_range: tuple[float, float]) -> np.ndarray:
-    spans = {"soc": soc_range, "accel": (-3.0, 3.0), "speed": (0.0, 30.0), "demand": (-50.0, 250.0)}
+    spans = {
+        "soc": soc_range,
+        "accel": (-3.0, 3.0),
+        "speed": (0.0, 30.0),
+        "demand": (-50.0, 250.0),
+        "engine": (0.0, 500.0),
+        "motor": (0.0, 800.0),
+    }
     return np.array([spans[name.split("_")[0]] for name in features])
 
 
@@ -152,10 +159,16 @@ def policies(tmp_path_factory):
         "paper": save_policy(root / "paper", paper_features(HORIZON), hidden=(6, 5, 4), soc_range=(0.5, 0.7)),
         "all": save_policy(root / "all", ALL_FEATURES),
         "mahalanobis": save_policy(root / "maha", ALL_FEATURES, seed=1, mahalanobis=True),
+        "scalars": save_policy(  # no preview at all, the step's scalars in another order
+            root / "scalars",
+            ["engine_speed_radps", "soc", "accel_mps2", "motor_speed_radps"],
+            hidden=(7, 3),
+            soc_range=(0.5, 0.7),
+        ),
     }
 
 
-@pytest.mark.parametrize("kind", ["paper", "all", "mahalanobis"])
+@pytest.mark.parametrize("kind", ["paper", "all", "mahalanobis", "scalars"])
 def test_real_observations_decide_the_same(vehicle, policies, kind) -> None:
     numpy_policy, c_policy = pair(vehicle, policies[kind])
     model = vehicle.control_model
@@ -168,7 +181,7 @@ def test_real_observations_decide_the_same(vehicle, policies, kind) -> None:
         assert c_policy.fallbacks_by_cause["distance"] > 0
 
 
-@pytest.mark.parametrize("kind", ["paper", "all", "mahalanobis"])
+@pytest.mark.parametrize("kind", ["paper", "all", "mahalanobis", "scalars"])
 def test_random_observations_decide_the_same(vehicle, policies, kind) -> None:
     # a wide margin lets the network decide far outside its ranges too (and the clamps act)
     numpy_policy, c_policy = pair(vehicle, policies[kind], ood_margin=3.0)

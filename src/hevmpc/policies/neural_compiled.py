@@ -48,26 +48,16 @@ if TYPE_CHECKING:
 
 CACHE_SUBDIR = "dnn-c"
 MODULE_PREFIX = "_hevmpc_dnn_"
-SCALARS = (
-    "soc",
-    "speed_mps",
-    "accel_mps2",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-)
-"""``Observation`` attributes the C reads, in the order of its ``S_*`` indices."""
-_SAFETY_SCALARS = (
+SAFETY_SCALARS = (
     "soc",
     "demand_torque_nm",
     "motor_speed_radps",
     "engine_max_torque_nm",
     "motor_max_torque_nm",
 )
-PREVIEW_FIELDS = ("accel_mps2", "speed_mps", "demand_torque_nm", "motor_speed_radps", "engine_speed_radps")
-"""``Preview`` fields a feature may read, in the order of the C's field indices."""
+"""``Observation`` attributes the safety layer reads; the C reads these, then the features' own
+scalars, then the preview fields they name (any attribute or field ``hevmpc.policies.features``
+knows: the names are the C's table, not a fixed list)."""
 IDLE, BOX, DISTANCE = 0, 1, 2
 """What ``decide`` returns instead of a split: braking or standstill (engine only, no network),
 or the guard that refused the step (the rule decides it)."""
@@ -108,22 +98,11 @@ class CompiledGuards:
 def generate_source(network: Network, guards: CompiledGuards, module_name: str) -> str:
     """The extension module's C: the network, the guards, the safety layer and the entry points."""
     sources = guards.features.sources
-    kinds, slots, indices = [], [], []
-    for src in sources:
-        if src.index is None:
-            kinds.append(0)
-            slots.append(SCALARS.index(src.field))
-            indices.append(0)
-        else:
-            kinds.append(1)
-            slots.append(PREVIEW_FIELDS.index(src.field))
-            indices.append(src.index)
-    needed = set(_SAFETY_SCALARS) | {s.field for s in sources if s.index is None}
-    scalar_needed = [1 if name in needed else 0 for name in SCALARS]
-    field_used = [
-        1 if any(k == 1 and s == p for k, s in zip(kinds, slots, strict=True)) else 0
-        for p in range(len(PREVIEW_FIELDS))
-    ]
+    scalars = tuple(dict.fromkeys([*SAFETY_SCALARS, *(s.field for s in sources if s.index is None)]))
+    fields = tuple(dict.fromkeys(s.field for s in sources if s.index is not None))
+    kinds = [0 if src.index is None else 1 for src in sources]
+    slots = [scalars.index(src.field) if src.index is None else fields.index(src.field) for src in sources]
+    indices = [src.index or 0 for src in sources]
     limits, model = guards.limits, guards.model
     if guards.distance is None:
         distance = "#define DISTANCE_GUARD 0\n#define DISTANCE_THRESHOLD 0.0\n" + _array(
@@ -147,12 +126,10 @@ def generate_source(network: Network, guards: CompiledGuards, module_name: str) 
         network_header=header_text(network, module_name),
         network_code=network_code,
         n_features=len(sources),
-        n_scalars=len(SCALARS),
-        n_fields=len(PREVIEW_FIELDS),
-        scalar_names=", ".join(f'"{s}"' for s in SCALARS),
-        field_names=", ".join(f'"{f}"' for f in PREVIEW_FIELDS),
-        scalar_needed=_array("int", "scalar_needed", scalar_needed),
-        field_used=_array("int", "field_used", field_used),
+        n_scalars=len(scalars),
+        n_fields=len(fields),
+        scalar_names=", ".join(f'"{name}"' for name in scalars),
+        field_names="".join(f'"{name}", ' for name in fields) + "NULL",
         feature_kind=_array("int", "feature_kind", kinds),
         feature_slot=_array("int", "feature_slot", slots),
         feature_index=_array("int", "feature_index", indices),
@@ -175,11 +152,11 @@ def generate_source(network: Network, guards: CompiledGuards, module_name: str) 
         sample_time=_number(model.sample_time_s),
         bisection_steps=limits.bisection_steps,
         bisection_gap=_number(limits.bisection_gap),
-        s_soc=SCALARS.index("soc"),
-        s_td=SCALARS.index("demand_torque_nm"),
-        s_wm=SCALARS.index("motor_speed_radps"),
-        s_te=SCALARS.index("engine_max_torque_nm"),
-        s_tm=SCALARS.index("motor_max_torque_nm"),
+        s_soc=scalars.index("soc"),
+        s_td=scalars.index("demand_torque_nm"),
+        s_wm=scalars.index("motor_speed_radps"),
+        s_te=scalars.index("engine_max_torque_nm"),
+        s_tm=scalars.index("motor_max_torque_nm"),
     )
 
 
@@ -303,16 +280,18 @@ static double hevmpc_tanh(double x)
 #define N_R_DISCHARGE {n_r_discharge}
 #define N_R_CHARGE {n_r_charge}
 
+/* the observation's scalars, the preview's fields (NULL-terminated: there may be none) */
 static const char *scalar_names[N_SCALARS] = {{{scalar_names}}};
-static const char *field_names[N_FIELDS] = {{{field_names}}};
-{scalar_needed}{field_used}{feature_kind}{feature_slot}{feature_index}
+static const char *field_names[N_FIELDS + 1] = {{{field_names}}};
+/* per feature: 0 a scalar, 1 a preview field; which one; the preview element */
+{feature_kind}{feature_slot}{feature_index}
 /* the widened training ranges (NeuralPolicy.input_bounds) */
 {lower}{upper}
 {distance}
 /* battery power b0..b5 of Pb(Tm, wm) in W (paper Eq. 2b); Vc, R_discharge, R_charge (SOC) */
 {b}{voc}{r_discharge}{r_charge}
 static PyObject *scalar_keys[N_SCALARS];
-static PyObject *field_keys[N_FIELDS];
+static PyObject *field_keys[N_FIELDS + 1];
 static PyObject *key_moving;
 static PyObject *key_preview;
 
@@ -459,7 +438,6 @@ static int read_scalars(PyObject *obs, double *s)
     for (i = -1; i < N_SCALARS; ++i) {{
         int k = i < 0 ? S_TD : i; /* the demand first */
         if (k == S_TD && i >= 0) continue;
-        if (!scalar_needed[k]) continue;
         value = PyObject_GetAttr(obs, scalar_keys[k]);
         if (value == NULL) return -1;
         s[k] = PyFloat_AsDouble(value);
@@ -480,7 +458,6 @@ static int read_features(PyObject *obs, const double *s, double *x)
         if (feature_kind[i] == 0) x[i] = s[feature_slot[i]];
     preview = NULL;
     for (f = 0; f < N_FIELDS; ++f) {{
-        if (!field_used[f]) continue;
         if (preview == NULL) {{
             preview = PyObject_GetAttr(obs, key_preview);
             if (preview == NULL) return -1;
