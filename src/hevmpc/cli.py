@@ -260,17 +260,46 @@ def run_study(
         Path | None, typer.Option("--config", help="Study file (TOML); default study if absent.")
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help="The same pipeline on a small budget.")] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers",
+            help="Local worker processes of the data collection and the evaluation "
+            "(default: the study file's [collect] workers).",
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="Dask scheduler address, e.g. tcp://host:8786, for the data collection and the "
+            "evaluation (needs the extra cluster: hevmpc with Dask).",
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress output.")] = False,
 ) -> None:
-    """The paper's study end to end: drives, DP and lambda, NMPC data, training, evaluation, report."""
+    """The paper's study end to end: drives, DP and lambda, NMPC data, training, evaluation, report.
+
+    Interrupted, the finished evaluation runs are kept: the same command resumes them."""
     from hevmpc.experiments.config import load_study
     from hevmpc.experiments.pipeline import publish_report, run_stages
     from hevmpc.experiments.stages import study_stages
 
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers {workers}: must be at least 1")
+    if scheduler is not None:
+        from hevmpc.jobs import require_distributed
+
+        try:
+            require_distributed()
+        except InputError as exc:
+            raise InputError(f"--scheduler: {exc}") from None
     study = load_study(config)
     if quick:
         study = study.quick_version()
-    outcomes = run_stages(study_stages(study), study, out, quiet=quiet, log=typer.echo)
+    outcomes = run_stages(
+        study_stages(study), study, out, quiet=quiet, log=typer.echo, workers=workers, scheduler=scheduler
+    )
     index = publish_report(out, out / "stages" / "report" / outcomes[-1].summary["index"])
     typer.echo(f"report: {index}")
 

@@ -1,21 +1,31 @@
 """Evaluation: every strategy on every drive and standard cycle, through the one simulator.
 
-Each (cycle, strategy) run is a job; jobs run in worker processes (strategies are built inside
-the worker: CasADi solvers do not pickle). Every trace is kept as Parquet for the report's
-figures; the summaries go to ``results.json``.
+Each (cycle, strategy) run is a job of ``hevmpc.jobs`` (the runner of ``hevmpc sweep``): in this
+process, in local worker processes or on a Dask cluster (strategies are built inside the worker:
+CasADi solvers do not pickle). A worker returns the run's summary and trace; this process writes
+the trace (Parquet, for the report's figures) and then the summary as the job's part, so an
+interrupted evaluation resumes with every finished run once. The summaries go to
+``results.json``.
 """
 
 from __future__ import annotations
 
 import json
-import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.policies import make_policy
 from hevmpc.sim.simulator import simulate
+from hevmpc.vehicle.vehicle import Vehicle
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+HEAVY_FIRST = {"dp": 0, "nmpc": 1}
+"""Start order by strategy (others after): the long jobs first keep every worker busy to the end."""
 
 
 @dataclass(frozen=True)
@@ -31,8 +41,9 @@ class EvalJob:
     lambda_file: str | None
     policy_dir: str | None
     trace_dir: str
-    vehicle: str = "paper"
-    """Built-in vehicle name or vehicle file (resolved in the worker)."""
+    """Where this process writes the run's trace (the worker returns it)."""
+    vehicle: Vehicle | str = "paper"
+    """The vehicle, or a built-in vehicle name or vehicle file (resolved in the worker)."""
     variant: str = ""
     """Empty for the study's own run of the strategy; else the ablation it belongs to (``N=1``,
     ``polynomial``, ``paper lambda``, ``seed 12``)."""
@@ -63,11 +74,25 @@ def policy_options(job: EvalJob) -> dict[str, object]:
     return {}
 
 
-def run_job(job: EvalJob) -> dict[str, Any]:
-    """Simulate one job, add its DP reference if asked, write its trace (Parquet); its summary."""
+@dataclass(frozen=True)
+class EvalRun:
+    """What a worker returns for a job: the run's summary and its trace."""
+
+    summary: dict[str, Any]
+    trace: pd.DataFrame
+
+
+def trace_name(job: EvalJob) -> str:
+    """The file name of the job's trace."""
+    return f"{job.cycle.name}__{job.label.replace(' ', '_').replace('=', '')}.parquet"
+
+
+def run_job(job: EvalJob) -> EvalRun:
+    """Simulate one job and add its DP reference if asked: its summary and trace (nothing written,
+    so that a worker on another machine needs no folder of this one's but its inputs)."""
     from hevmpc.vehicle.registry import resolve_vehicle
 
-    vehicle = resolve_vehicle(job.vehicle)
+    vehicle = resolve_vehicle(job.vehicle) if isinstance(job.vehicle, str) else job.vehicle
     policy = make_policy(job.strategy, vehicle, **policy_options(job))
     trajectory = simulate(job.cycle, policy, soc0=job.soc0, horizon=job.horizon)
     summary = trajectory.summary()
@@ -83,36 +108,46 @@ def run_job(job: EvalJob) -> dict[str, Any]:
     summary["set"] = job.drive_set
     summary["variant"] = job.variant
     summary["label"] = job.label
-    name = f"{job.cycle.name}__{job.label.replace(' ', '_').replace('=', '')}.parquet"
-    trajectory.to_dataframe().to_parquet(Path(job.trace_dir) / name, index=False)
-    summary["trace"] = name
-    return summary
+    summary["trace"] = trace_name(job)
+    return EvalRun(summary, trajectory.to_dataframe())
 
 
-def run_jobs(jobs: list[EvalJob], *, workers: int, progress: bool) -> list[dict[str, Any]]:
-    """Run jobs in parallel; results in job order. Heavy jobs (dp, nmpc) are started first."""
-    from hevmpc.progress import progress_iter
+def _keeper(jobs: list[EvalJob]) -> Callable[[int, EvalRun], dict[str, Any]]:
+    """``keep`` of the runner: the trace written (atomically) before the summary becomes a part."""
+    from hevmpc.jobs import write_atomic
 
-    weight = {"dp": 0, "nmpc": 1}
-    order = sorted(range(len(jobs)), key=lambda i: weight.get(jobs[i].strategy, 2))
-    results: list[dict[str, Any] | None] = [None] * len(jobs)
-    workers = max(1, min(workers, os.cpu_count() or 1, len(jobs)))
-    if workers == 1:
-        for i in progress_iter(order, total=len(jobs), label="evaluate", enabled=progress):
-            results[i] = run_job(jobs[i])
-    else:
-        from concurrent.futures import as_completed
+    def keep(index: int, run: EvalRun) -> dict[str, Any]:
+        target = Path(jobs[index].trace_dir) / run.summary["trace"]
+        write_atomic(target, lambda p: run.trace.to_parquet(p, index=False))
+        return run.summary
 
-        from hevmpc.interrupts import worker_pool
+    return keep
 
-        # an interrupt or a failed job ends the workers at once (a plain pool finishes its jobs)
-        with worker_pool(workers) as pool:
-            futures = {pool.submit(run_job, jobs[i]): i for i in order}
-            for future in progress_iter(
-                as_completed(futures), total=len(jobs), label="evaluate", enabled=progress
-            ):
-                results[futures[future]] = future.result()
-    return [r for r in results if r is not None]
+
+def run_jobs(
+    jobs: list[EvalJob],
+    *,
+    workers: int,
+    progress: bool,
+    scheduler: str | None = None,
+    parts: Path | None = None,
+) -> list[dict[str, Any]]:
+    """Run the jobs (``workers`` local processes, or on the Dask scheduler at ``scheduler``); their
+    summaries in job order. With ``parts``, each finished job is kept there and a rerun with the
+    same jobs and folder runs only the missing ones. Heavy jobs (dp, nmpc) are started first."""
+    from hevmpc.jobs import run_jobs as run_job_list
+
+    return run_job_list(
+        run_job,
+        jobs,
+        keep=_keeper(jobs),
+        parts=parts,
+        workers=workers,
+        scheduler=scheduler,
+        order=lambda job: HEAVY_FIRST.get(job.strategy, len(HEAVY_FIRST)),
+        progress=progress,
+        label="evaluate",
+    )
 
 
 def write_results(path: Path, results: list[dict[str, Any]]) -> None:

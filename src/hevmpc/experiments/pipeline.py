@@ -56,6 +56,11 @@ class StageContext:
     work_dir: Path | None = None
     """Scratch that survives an interrupted run of this stage with this key (a resumable stage,
     e.g. the NMPC data collection, keeps its finished parts here); removed once the stage is done."""
+    workers: int | None = None
+    """Local worker processes of the stages that run jobs (None: the study file's ``[collect]
+    workers``). Where the work runs is not part of any key: the results are the same."""
+    scheduler: str | None = None
+    """Address of a Dask scheduler that runs those stages' jobs instead (``hevmpc.jobs``)."""
 
 
 @dataclass(frozen=True)
@@ -110,8 +115,11 @@ def run_stages(
     *,
     quiet: bool = False,
     log: Callable[[str], None] = print,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> list[StageOutcome]:
-    """Run the stages in order into ``OUT/stages``, reusing each whose key is unchanged; their outcomes."""
+    """Run the stages in order into ``OUT/stages``, reusing each whose key is unchanged; their
+    outcomes. ``workers`` and ``scheduler`` say where the stages' jobs run (``StageContext``)."""
     prepare_run_dir(out)
     keys: dict[str, str] = {}
     outcomes = []
@@ -144,6 +152,8 @@ def run_stages(
                 quiet=quiet,
                 log=log,
                 work_dir=work,
+                workers=workers,
+                scheduler=scheduler,
             )
             summary = stage.run(ctx)
             seconds = time.perf_counter() - t0

@@ -4,6 +4,8 @@ evaluation -> report. Each reads only its part of the configuration (see ``Stage
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +124,8 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
             config,
             scratch,
             vehicle=study_vehicle(ctx.config),
-            workers=c.workers,
+            workers=ctx.workers or c.workers,
+            scheduler=ctx.scheduler,
             progress=progress_enabled(ctx.quiet),
         )
     scratch.rename(ctx.out_dir / DATASET_DIR)
@@ -186,14 +189,21 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     drive_set = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR)
     cycles = [(d, "trained") for d in drive_set.trained] + [(d, "untrained") for d in drive_set.untrained]
     cycles += [(standard_cycle(name), "standard") for name in c.standard_cycles]
-    traces = ctx.out_dir / "traces"
-    traces.mkdir()
-    dp_dir = ctx.inputs.get("dp")
-    train_dir = ctx.inputs.get("train")
+    # finished runs (parts, traces) are kept in the stage's scratch: an interrupted run resumes there
+    scratch = ctx.work_dir or ctx.out_dir / ".work"
+    traces = scratch / "traces"
+    traces.mkdir(parents=True, exist_ok=True)
+    for stale in traces.glob(".*.tmp-*"):  # a trace half-written by a killed run
+        stale.unlink()
+    # absolute: a worker of a cluster has its own working folder (it reads the inputs from a file
+    # system shared at the same path)
+    dp_dir = ctx.inputs["dp"].resolve() if "dp" in ctx.inputs else None
+    train_dir = ctx.inputs["train"].resolve() if "train" in ctx.inputs else None
     lambda_file = str(dp_dir / "lambda.json") if dp_dir else None
     policy_dir = str(train_dir / POLICY_DIR) if train_dir else None
     horizon = ctx.config.nmpc.horizon
     dp_grid = (ctx.config.dp.soc_points, ctx.config.dp.split_points) if c.dp_reference else None
+    vehicle = study_vehicle(ctx.config)  # built here: a worker needs no vehicle file
     # (strategy, variant, overrides) of every run on every cycle
     runs: list[tuple[str, str, dict[str, Any]]] = [(strategy, "", {}) for strategy in c.strategies]
     a = ctx.config.ablation
@@ -219,15 +229,34 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
                 "lambda_file": lambda_file,
                 "policy_dir": policy_dir,
                 "trace_dir": str(traces),
-                "vehicle": ctx.config.vehicle,
+                "vehicle": vehicle,
                 "variant": variant,
                 "dp_grid": dp_grid,
                 **overrides,
             }
             jobs.append(EvalJob(**job))
-    results = run_jobs(jobs, workers=ctx.config.collect.workers, progress=progress_enabled(ctx.quiet))
+    results = run_jobs(
+        jobs,
+        workers=_workers(ctx),
+        scheduler=ctx.scheduler,
+        parts=scratch / "parts",
+        progress=progress_enabled(ctx.quiet),
+    )
+    # linked, not moved: the scratch stays whole until the stage is in place (a kill in between
+    # resumes with every trace)
+    shutil.copytree(traces, ctx.out_dir / "traces", copy_function=os.link)
+    if ctx.work_dir is None:
+        shutil.rmtree(scratch)
     write_results(ctx.out_dir / "results.json", results)
     return {"runs": len(results)}
+
+
+def _workers(ctx: StageContext) -> int:
+    """The local worker processes of a stage's jobs: ``hevmpc run --workers``, else the study
+    file's ``[collect] workers`` up to the machine's CPUs."""
+    if ctx.workers is not None:
+        return ctx.workers
+    return max(1, min(ctx.config.collect.workers, os.cpu_count() or 1))
 
 
 def _pil(ctx: StageContext) -> dict[str, Any]:

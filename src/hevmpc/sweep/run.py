@@ -1,6 +1,7 @@
 """Running a sweep: one job per (variant, cycle, strategy), locally or on a Dask cluster.
 
-Each finished job is written as one part, atomically (``DIR/parts/job-NNNNN.json``), and
+The jobs run through ``hevmpc.jobs`` (the study's evaluation uses the same runner). Each
+finished job is written as one part, atomically (``DIR/parts/job-NNNNN.json``), and
 ``DIR/results.parquet`` is rewritten atomically from the parts done so far after every one, in
 job order: a sweep stopped at any moment (``kill -9`` included) keeps every finished row once,
 and the same sweep file run again into the same folder runs only the missing jobs. ``sweep.json``
@@ -17,12 +18,9 @@ from __future__ import annotations
 import functools
 import json
 import math
-import os
 import shutil
 import time
-from collections.abc import Callable, Generator, Sequence
-from concurrent.futures import as_completed
-from contextlib import closing
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +29,8 @@ import pandas as pd
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
-from hevmpc.interrupts import worker_pool
+from hevmpc.jobs import remove_stale_parts, require_distributed, write_atomic
+from hevmpc.jobs import run_jobs as run_job_list
 from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.sweep.config import Sweep, SweepSection
 from hevmpc.vehicle.vehicle import Vehicle
@@ -39,8 +38,6 @@ from hevmpc.vehicle.vehicle import Vehicle
 IDENTITY_FILE = "sweep.json"
 RESULTS_FILE = "results.parquet"
 PARTS_DIR = "parts"
-PART_PREFIX = "job-"
-CLUSTER_EXTRA = "hevmpc[cluster]"
 TIMING_PREFIXES = ("compute_us.", "job_s")
 """Columns that measure time (they differ between runs of the same job)."""
 
@@ -122,24 +119,6 @@ def run_job(job: Job, section: SweepSection) -> dict[str, Any]:
     }
 
 
-def _part(folder: Path, index: int) -> Path:
-    return folder / f"{PART_PREFIX}{index:05d}.json"
-
-
-def _write_atomic(target: Path, write: Callable[[Path], object]) -> None:
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _write_text(path: Path, text: str) -> None:
-    path.write_text(text + "\n")
-
-
 def _json_value(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -148,58 +127,16 @@ def _json_value(value: Any) -> Any:
     return value
 
 
+def _keep_row(index: int, row: dict[str, Any]) -> dict[str, Any]:
+    """A job's row as JSON values (NumPy scalars as Python's, non-finite floats as null)."""
+    return {k: _json_value(v) for k, v in row.items()}
+
+
 def results_frame(rows: Sequence[dict[str, Any]]) -> pd.DataFrame:
     """The rows as one frame, columns in first-seen order (a strategy's own settings columns are
     empty in the others' rows)."""
     names = list(dict.fromkeys(k for r in rows for k in r))
     return pd.DataFrame([{k: r.get(k) for k in names} for r in rows], columns=names)
-
-
-def _local_results(
-    todo: list[Job], section: SweepSection, workers: int
-) -> Generator[tuple[int, dict[str, Any]], None, None]:
-    if workers <= 1:
-        for job in todo:
-            yield job.index, run_job(job, section)
-        return
-    with worker_pool(workers) as pool:
-        futures = {pool.submit(run_job, job, section): job.index for job in todo}
-        for future in as_completed(futures):
-            yield futures[future], future.result()
-
-
-def require_distributed() -> None:
-    """An ``InputError`` naming the install extra when dask.distributed is missing."""
-    try:
-        import distributed  # noqa: F401
-    except ImportError:
-        raise InputError(f"a Dask cluster needs dask.distributed: pip install '{CLUSTER_EXTRA}'") from None
-
-
-def _dask_results(
-    todo: list[Job], section: SweepSection, address: str
-) -> Generator[tuple[int, dict[str, Any]], None, None]:
-    from distributed import Client
-    from distributed import as_completed as dask_completed
-
-    try:
-        client = Client(address, timeout="20s")
-    except OSError as exc:
-        raise InputError(f"Dask scheduler {address}: cannot connect ({exc})") from None
-    futures = []
-    try:
-        futures = [
-            client.submit(run_job, job, section, key=f"hevmpc-sweep-job-{job.index}", pure=False)
-            for job in todo
-        ]
-        index_of = {f.key: job.index for f, job in zip(futures, todo, strict=True)}
-        for future in dask_completed(futures):
-            yield index_of[future.key], future.result()
-    except BaseException:
-        client.cancel(futures)  # the cluster stops working for a sweep that has stopped
-        raise
-    finally:
-        client.close()
 
 
 def open_sweep_dir(out: Path, identity: dict[str, Any], *, force: bool) -> None:
@@ -217,9 +154,10 @@ def open_sweep_dir(out: Path, identity: dict[str, Any], *, force: bool) -> None:
             shutil.rmtree(out)
     (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
     if not marker.is_file():
-        _write_atomic(marker, lambda p: p.write_text(json.dumps(identity, indent=2) + "\n"))
+        write_atomic(marker, lambda p: p.write_text(json.dumps(identity, indent=2) + "\n"))
     # what a killed run left half-written (the figures' temporary folders: write_report)
-    for stale in [*(out / PARTS_DIR).glob(".*.tmp-*"), *out.glob(f".{RESULTS_FILE}.tmp-*")]:
+    remove_stale_parts(out / PARTS_DIR)
+    for stale in out.glob(f".{RESULTS_FILE}.tmp-*"):
         stale.unlink(missing_ok=True)
 
 
@@ -246,44 +184,38 @@ def run_sweep(
     progress: bool = False,
     on_part: Callable[[int], None] | None = None,
 ) -> pd.DataFrame:
-    """Run the jobs of ``sweep`` not yet done in ``out``; the whole results frame."""
-    from hevmpc.progress import progress_bar
+    """Run the jobs of ``sweep`` not yet done in ``out``; the whole results frame.
 
+    The jobs go through ``hevmpc.jobs.run_jobs`` (one part a job in ``out/parts``);
+    ``results.parquet`` is rewritten from the parts after every job."""
     out = Path(out)
     if workers < 1:
         raise InputError(f"workers {workers}: must be at least 1")
     if scheduler:
         require_distributed()
     open_sweep_dir(out, sweep.identity, force=force)
-    parts = out / PARTS_DIR
     lambdas = variant_lambdas(sweep, progress)
     jobs = plan_jobs(sweep, lambdas)
-    done: dict[int, dict[str, Any]] = {}
-    for job in jobs:
-        if _part(parts, job.index).is_file():
-            done[job.index] = json.loads(_part(parts, job.index).read_text())
-    todo = [j for j in jobs if j.index not in done]
 
-    def publish() -> None:
+    def publish(done: dict[int, dict[str, Any]]) -> None:
         frame = results_frame([done[i] for i in sorted(done)])
-        _write_atomic(out / RESULTS_FILE, lambda p: frame.to_parquet(p, index=False))
+        write_atomic(out / RESULTS_FILE, lambda p: frame.to_parquet(p, index=False))
 
-    results = (
-        _dask_results(todo, sweep.section, scheduler)
-        if scheduler
-        else _local_results(todo, sweep.section, workers)
+    def after_part(index: int, done: dict[int, dict[str, Any]]) -> None:
+        publish(done)
+        if on_part is not None:
+            on_part(index)
+
+    rows = run_job_list(
+        functools.partial(run_job, section=sweep.section),
+        jobs,
+        keep=_keep_row,
+        parts=out / PARTS_DIR,
+        workers=workers,
+        scheduler=scheduler,
+        progress=progress,
+        label="sweep",
+        on_part=after_part,
     )
-    with (
-        closing(results),
-        progress_bar(len(todo), label="sweep", unit="jobs", per_minute=True, enabled=progress) as advance,
-    ):
-        for index, row in results:
-            text = json.dumps({k: _json_value(v) for k, v in row.items()})
-            _write_atomic(_part(parts, index), functools.partial(_write_text, text=text))
-            done[index] = json.loads(text)  # as a resumed sweep reads it back
-            publish()
-            advance()
-            if on_part is not None:
-                on_part(index)
-    publish()
+    publish(dict(enumerate(rows)))
     return pd.read_parquet(out / RESULTS_FILE)
