@@ -265,7 +265,7 @@ def run_study(
         typer.Option(
             "--workers",
             help="Local worker processes of the data collection and the evaluation "
-            "(default: the study file's [collect] workers).",
+            "(default: the study file's collect.workers).",
         ),
     ] = None,
     scheduler: Annotated[

@@ -3,9 +3,11 @@ on one worker and on several, the parent alone writes, a parts folder resumes.""
 
 import json
 import os
+import sys
 
 import pytest
 
+from hevmpc.cli import main
 from hevmpc.errors import InputError
 from hevmpc.jobs import part_path, run_jobs
 
@@ -64,3 +66,23 @@ def test_a_parts_folder_resumes_without_lost_or_doubled_rows(tmp_path):
 def test_workers_below_one_are_refused():
     with pytest.raises(InputError, match="at least 1"):
         run_jobs(square, JOBS, keep=keep_in_parent, workers=0)
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--workers", "0"], "--workers 0: must be at least 1"),
+        (["--scheduler", "tcp://127.0.0.1:1"], "hevmpc[cluster]"),
+    ],
+)
+def test_run_refuses_bad_workers_and_a_missing_dask_before_any_work(
+    tmp_path, capsys, monkeypatch, option, message
+):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as without the extra
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--quick", *option, "--out", str(out)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert not out.exists()
