@@ -177,9 +177,13 @@ def test_zero_rounds_is_the_plain_training(data_dir, two_rounds, tmp_path):
     _, _, scratch, _ = two_rounds
     plain = train_policy(data_dir, tmp_path / "plain", config=tiny(0))
     zero = train_policy(data_dir, tmp_path / "zero", config=tiny(3), dagger=0, drives=DRIVES)
-    assert "dagger" not in plain and "dagger" not in zero
+    lines: list[str] = []  # the settings' rounds without drives: the plain training, and a line says so
+    undriven = train_policy(data_dir, tmp_path / "undriven", config=tiny(3), log=lines.append)
+    assert "dagger" not in plain and "dagger" not in zero and "dagger" not in undriven
+    assert len(lines) == 1 and "no --drives" in lines[0]
     for key, value in weights(tmp_path / "plain").items():
         np.testing.assert_array_equal(value, weights(tmp_path / "zero")[key])
+        np.testing.assert_array_equal(value, weights(tmp_path / "undriven")[key])
         np.testing.assert_array_equal(value, weights(scratch / "round-00" / "policy")[key])
 
 

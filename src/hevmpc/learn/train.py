@@ -178,7 +178,8 @@ def train_policy(
 
     DAgger (``hevmpc.learn.dagger``): ``dagger`` replaces ``[dagger] rounds``; with rounds > 0
     ``drives`` (cycles, or a folder: a route-drives folder's trained drives, else its CSVs) are
-    rolled out; the NMPC labelling them is ``vehicle``'s (default: the dataset's, by name) with
+    rolled out (without them the settings' rounds fall back to 0; an explicit ``dagger`` > 0 is
+    an error); the NMPC labelling them is ``vehicle``'s (default: the dataset's, by name) with
     ``lambda_file`` (default: the one the dataset was collected with). Rounds are kept in
     ``work_dir`` (default ``OUT.dagger`` beside the output, removed when done) for a rerun to
     resume; ``log`` gets one line a round.
@@ -207,6 +208,11 @@ def train_policy(
             raise InputError(f"--dagger {dagger}: must be a non-negative number of rounds")
         settings = settings.with_dagger(dagger)
     dataset = load_dataset(data)
+    if settings.dagger.rounds > 0 and drives is None and dagger is None:
+        # the settings' default K needs drives, which a dataset does not hold: the plain training
+        if log is not None:
+            log(f"DAgger: {settings.dagger.rounds} round(s) by default, but no --drives: plain training")
+        settings = settings.with_dagger(0)
     if settings.dagger.rounds > 0:
         return _train_with_dagger(
             dataset, settings, out, force, progress, drives, lambda_file, vehicle, work_dir, log
