@@ -101,7 +101,7 @@ def test_features_and_fast_path_match_the_network(vehicle, policy_dir) -> None:
 
 
 def test_braking_and_standstill_do_not_call_the_network(vehicle, policy_dir) -> None:
-    policy = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON)
+    policy = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON, backend="numpy")
 
     def fail(x):
         raise AssertionError("network called")
@@ -115,7 +115,7 @@ def test_braking_and_standstill_do_not_call_the_network(vehicle, policy_dir) -> 
 @pytest.mark.parametrize("raw", [-1e6, -0.3, 0.0, 0.4, 1.0, 1.7, 1e9, math.nan, math.inf, -math.inf])
 def test_safety_layer_keeps_model_soc_and_limits(vehicle, policy_dir, raw) -> None:
     model = vehicle.control_model
-    policy = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON, ood_margin=100.0)
+    policy = NeuralPolicy(vehicle, policy_dir=policy_dir, horizon=HORIZON, ood_margin=100.0, backend="numpy")
     policy.network_u0 = lambda x: raw  # type: ignore[method-assign]
     grid = np.linspace(0.0, 1.0, 401)
     checked = 0

@@ -123,16 +123,23 @@ def with_scaled_drives(drives: Sequence[Cycle], scales: Sequence[float]) -> list
     return [*drives, *(scaled_drive(d, f) for f in scales for d in drives)]
 
 
-def default_features(horizon: int) -> list[str]:
-    """The paper's inputs (SOC, previewed accelerations) plus what richer sets need."""
+def default_features(horizon: int, full: bool = False) -> list[str]:
+    """The paper's inputs (SOC, previewed accelerations) plus what richer sets need; in full
+    operation (``full``) also how long the engine has run (the start a stop would cost)."""
     from hevmpc.policies.features import paper_features
 
     extra = [
         "speed_mps",
         *(f"demand_torque_{i}" for i in range(horizon)),
         *(f"speed_{i}" for i in range(horizon)),
+        *(["engine_on_time_s"] if full else []),
     ]
     return [*paper_features(horizon), *extra]
+
+
+def is_full(vehicle: Vehicle | None) -> bool:
+    """Whether ``vehicle`` runs in full-hybrid operation (its datasets carry the engine state)."""
+    return vehicle is not None and vehicle.params.operation.mode == "full"
 
 
 class _Recorder(Policy):
@@ -147,7 +154,7 @@ class _Recorder(Policy):
         self.nmpc = nmpc
         self.extract = FeatureExtractor(features)
         self.n_features = len(features)
-        self.rows: list[tuple[int, np.ndarray, np.ndarray, str, float]] = []
+        self.rows: list[tuple[int, np.ndarray, np.ndarray, str, float, np.ndarray]] = []
 
     def reset(self) -> None:
         self.nmpc.reset()
@@ -165,8 +172,9 @@ class _Recorder(Policy):
                 u = np.asarray(solution.u, dtype=float)
                 status, solve_us = solution.status, solution.solve_time_s * 1e6
             x = self.extract(obs, np.empty(self.n_features))
-            self.rows.append((obs.step, x, u, status, solve_us))
-        return Decision(step.u, step.fallback)
+            on = np.full(horizon, np.nan) if step.schedule is None else step.schedule.astype(float)
+            self.rows.append((obs.step, x, u, status, solve_us, on))
+        return Decision(step.u, step.fallback, step.engine_on)
 
 
 def run_episode(
@@ -179,11 +187,12 @@ def run_episode(
 
     ``vehicle`` defaults to the default vehicle; ``equivalence_factor`` (the NMPC's lambda) to
     the one ``config.lambda_file`` or the package gives (``NmpcPolicy``)."""
-    from hevmpc.learn.dataset import samples_frame
+    from hevmpc.learn.dataset import engine_names, samples_frame
     from hevmpc.policies.nmpc import NmpcPolicy
     from hevmpc.sim.simulator import simulate
 
-    features = config.features or default_features(config.horizon)
+    full = is_full(vehicle)
+    features = config.features or default_features(config.horizon, full)
     nmpc = NmpcPolicy(
         vehicle or Vehicle.default(),
         horizon=config.horizon,
@@ -221,6 +230,10 @@ def run_episode(
         status=[r[3] for r in rows],
         solve_us=[r[4] for r in rows],
     )
+    if full:
+        on = np.array([r[5] for r in rows]).reshape(n, config.horizon)
+        for i in range(config.horizon):
+            frame[engine_names(config.horizon)[i]] = on[:, i]
     frame.insert(2, "episode", episode.index)
     frame.insert(3, "soc0", episode.soc0)
     return frame
@@ -416,7 +429,7 @@ def collect(
 
     frames = [pd.read_parquet(partial / _part_name(e.index)) for e in episodes]
     samples = pd.concat(frames, ignore_index=True)
-    features = config.features or default_features(config.horizon)
+    features = config.features or default_features(config.horizon, is_full(vehicle))
     meta = {
         "features": features,
         "horizon": config.horizon,

@@ -18,7 +18,7 @@ import numpy as np
 
 from hevmpc import __version__
 from hevmpc.cycles.cycle import Cycle
-from hevmpc.dp.full import FullDpProblem, full_costate_along
+from hevmpc.dp.full import FullDpPolicy, FullDpProblem, full_costate_along
 from hevmpc.dp.lambda_fit import (
     LambdaFit,
     LambdaProfile,
@@ -168,9 +168,33 @@ def dp_study(
     s = with_overrides(
         settings or default_dp_settings(), soc_points=soc_points, split_points=split_points, lambda_form=form
     )
-    run = run_dp(vehicle or Vehicle.default(), cycle, soc0=soc0, settings=s)
+    vehicle = vehicle or Vehicle.default()
+    if vehicle.params.operation.mode == "full":
+        return full_dp_study(cycle, out_dir, vehicle, soc0=soc0, settings=s)
+    run = run_dp(vehicle, cycle, soc0=soc0, settings=s)
     run.save(out_dir)
     return run.summary()
+
+
+def full_dp_study(
+    cycle: Cycle,
+    out_dir: str | Path,
+    vehicle: Vehicle,
+    *,
+    soc0: float | None = None,
+    settings: DpSettings | None = None,
+) -> dict[str, Any]:
+    """``dp_study`` in full operation: the full DP (SOC x engine state) of ``cycle`` replayed
+    through the simulator, its trace and ``summary.json`` in ``out_dir``. The paper's averaged-
+    profile lambda fits have no counterpart here (a full study's lambda is the co-state,
+    ``costate_lambda``)."""
+    policy = FullDpPolicy(vehicle, cycle, soc0, settings)
+    trajectory = simulate(cycle, policy, soc0=policy.result.soc0, vehicle=vehicle)
+    out = Path(out_dir)
+    trajectory.save(out)
+    summary = {**trajectory.summary(), **policy.result.summary()}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
 
 
 def costate_lambda(

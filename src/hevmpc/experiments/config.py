@@ -8,7 +8,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hevmpc.settings_io import read_settings_text, validate_toml
 
@@ -148,6 +148,24 @@ class StudyConfig(_Section):
     budget: Literal["full", "quick"] = "full"
     """``quick`` after ``quick_version`` (the report says so)."""
 
+    @model_validator(mode="after")
+    def _check_operation(self) -> StudyConfig:
+        # the averaged-drive lambda fit is the paper operation's DP; full operation has the co-state
+        if self.dp.lambda_method != "costate":
+            from hevmpc.errors import InputError
+            from hevmpc.vehicle.registry import resolve_vehicle
+
+            try:
+                mode = resolve_vehicle(self.vehicle).params.operation.mode
+            except InputError:
+                return self  # the vehicle's own error comes from the stage that builds it
+            if mode == "full":
+                raise ValueError(
+                    f'dp.lambda_method = "{self.dp.lambda_method}" is the paper operation\'s; '
+                    f'vehicle {self.vehicle!r} runs in full operation: use "costate"'
+                )
+        return self
+
     def quick_version(self) -> StudyConfig:
         """The same study on the ``[quick]`` budget."""
         q = self.quick
@@ -175,9 +193,17 @@ class StudyConfig(_Section):
         )
 
 
+SHIPPED_STUDIES = {"default": "default_study.toml", "full_hybrid": "full_hybrid.toml"}
+"""Studies that ship with the package, by the name ``--config`` takes for them."""
+
+
 def load_study(path: str | Path | None = None) -> StudyConfig:
-    """The study of a TOML file, or of the shipped ``default_study.toml`` when no path is given."""
-    if path is None:
-        text = resources.files("hevmpc.experiments").joinpath("default_study.toml").read_text()
-        return validate_toml(StudyConfig, text, "default_study.toml")
+    """The study of a TOML file, of a shipped study by name (``SHIPPED_STUDIES``: ``full_hybrid``),
+    or of the shipped ``default_study.toml`` when no path is given."""
+    name = "default" if path is None else str(path)
+    if name in SHIPPED_STUDIES and (path is None or not Path(name).exists()):
+        file = SHIPPED_STUDIES[name]
+        text = resources.files("hevmpc.experiments").joinpath(file).read_text()
+        return validate_toml(StudyConfig, text, file)
+    assert path is not None
     return validate_toml(StudyConfig, read_settings_text(path, "study file"), str(path))

@@ -62,6 +62,9 @@ class Dataset:
     """Recomputed from the samples (``samples_hash``)."""
     rows_total: int
     """All rows, including those whose status is not "ok"."""
+    engine_targets: FloatArray | None = None
+    """Full operation: (n_samples, horizon) the engine state of the NMPC's plan (1 on, 0 off),
+    columns ``engine_on_0`` .. (None in a paper-operation dataset)."""
 
     @property
     def n_samples(self) -> int:
@@ -90,6 +93,17 @@ class Dataset:
         """Inputs and targets of the selected rows (indices or a mask)."""
         return self.inputs[rows], self.targets[rows]
 
+    def rows(self, mask: NDArray[np.bool_]) -> Dataset:
+        """The samples where ``mask`` holds, as a dataset."""
+        return replace(
+            self,
+            inputs=self.inputs[mask],
+            targets=self.targets[mask],
+            drive_id=self.drive_id[mask],
+            step=self.step[mask],
+            engine_targets=None if self.engine_targets is None else self.engine_targets[mask],
+        )
+
 
 def sample_key(frame: pd.DataFrame) -> list[str]:
     """The columns that identify a sample: drive_id, episode (if present), step."""
@@ -99,7 +113,8 @@ def sample_key(frame: pd.DataFrame) -> list[str]:
 def samples_hash(frame: pd.DataFrame, features: Sequence[str], horizon: int) -> str:
     """SHA-256 of the samples without ``solve_us``, independent of row order and file split."""
     key = sample_key(frame)
-    columns = [*key, *features, *output_names(horizon), "status"]
+    engine = [c for c in engine_names(horizon) if c in frame.columns]
+    columns = [*key, *features, *output_names(horizon), *engine, "status"]
     ordered = frame.assign(drive_id=frame["drive_id"].astype(str)).sort_values(key, kind="stable")
     digest = hashlib.sha256()
     for name in columns:
@@ -112,6 +127,14 @@ def samples_hash(frame: pd.DataFrame, features: Sequence[str], horizon: int) -> 
         else:
             digest.update(np.ascontiguousarray(values.to_numpy(dtype=np.float64)).tobytes())
     return digest.hexdigest()
+
+
+ENGINE_PREFIX = "engine_on_"
+
+
+def engine_names(horizon: int) -> list[str]:
+    """Full operation's columns of the plan's engine state, ``engine_on_0`` .. ``engine_on_{N-1}``."""
+    return [f"{ENGINE_PREFIX}{i}" for i in range(horizon)]
 
 
 def _check_meta(path: Path, meta: Any) -> tuple[list[str], int]:
@@ -182,6 +205,7 @@ def load_dataset(path: str | Path) -> Dataset:
                 f"{file}: row {row_in_file}, column {numeric[col]}: not finite ({values[row, col]})"
             )
         kept = [*required, EPISODE] if EPISODE in frame.columns else required
+        kept += [c for c in engine_names(horizon) if c in frame.columns]
         frames.append(frame[kept].assign(_file=file.name))
     data = pd.concat(frames, ignore_index=True)
     data["drive_id"] = data["drive_id"].astype(str)
@@ -196,6 +220,12 @@ def load_dataset(path: str | Path) -> Dataset:
     data = data[data["status"].astype(str) == STATUS_OK].sort_values(key, kind="stable")
     if data.empty:
         raise InputError(f"{path}: no sample with status {STATUS_OK!r}")
+    engine = engine_names(horizon)
+    engine_targets = None
+    if all(c in data.columns for c in engine):
+        engine_targets = data[engine].to_numpy(dtype=np.float64)
+        if not np.isin(engine_targets, (0.0, 1.0)).all():
+            raise InputError(f"{path}: columns {engine[0]} ..: expected 0 or 1 on every trainable row")
     return Dataset(
         path=path,
         features=tuple(features),
@@ -208,6 +238,7 @@ def load_dataset(path: str | Path) -> Dataset:
         hash=str(meta["hash"]),
         content_hash=content_hash,
         rows_total=rows_total,
+        engine_targets=engine_targets,
     )
 
 

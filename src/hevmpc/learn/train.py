@@ -208,6 +208,12 @@ def train_policy(
             raise InputError(f"--dagger {dagger}: must be a non-negative number of rounds")
         settings = settings.with_dagger(dagger)
     dataset = load_dataset(data)
+    if dataset.engine_targets is not None:  # full operation: a mode network beside the split's
+        if dagger:  # asked for; the configured default rounds are the paper operation's
+            raise InputError(
+                f"{data}: a full-operation dataset (engine state): DAgger runs in the paper operation only"
+            )
+        return _train_full(dataset, settings.with_dagger(0), out, force, progress)
     if settings.dagger.rounds > 0 and drives is None and dagger is None:
         # the settings' default K needs drives, which a dataset does not hold: the plain training
         if log is not None:
@@ -223,6 +229,38 @@ def train_policy(
         result = train_network(dataset, settings, on_epoch=advance)
     with atomic_output_dir(out, force=force) as tmp:
         write_policy(tmp, dataset, settings, result)
+    meta: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())
+    return meta
+
+
+def _train_full(
+    dataset: Dataset, settings: TrainConfig, out: Path, force: bool, progress: bool
+) -> dict[str, Any]:
+    """Full operation (``hevmpc.policies.neural_full``): the split network on the engine-on
+    samples, the mode network on the plan's engine state of every sample, the same inputs and
+    structure search; the mode network goes into ``mode/``."""
+    from hevmpc.outputs import atomic_output_dir
+    from hevmpc.policies.neural_full import MODE_DIR, ON_THRESHOLD
+
+    assert dataset.engine_targets is not None
+    on = dataset.engine_targets[:, 0] == 1.0
+    if on.all() or not on.any():
+        raise InputError(f"{dataset.path}: the engine is {'on' if on.all() else 'off'} in every sample")
+    split_data = dataset.rows(on)
+    mode_data = replace(dataset, targets=dataset.engine_targets)
+    with progress_bar(
+        2 * training_budget(settings), label="training (split, mode)", unit="epochs", enabled=progress
+    ) as advance:
+        result = train_network(split_data, settings, on_epoch=advance)
+        mode = train_network(mode_data, settings, on_epoch=advance)
+    x_test, y_test = select_inputs(mode_data, settings).subset(mode.split.test)
+    agreement = float(np.mean((mode.network.forward(x_test)[:, 0] >= ON_THRESHOLD) == (y_test[:, 0] == 1.0)))
+    with atomic_output_dir(out, force=force) as tmp:
+        extra = {"operation": "full", "mode_network": MODE_DIR, "mode_test_agreement": agreement}
+        write_policy(tmp, split_data, settings, result, extra)
+        (tmp / MODE_DIR).mkdir()
+        role = {"role": "engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= 0.5"}
+        write_policy(tmp / MODE_DIR, mode_data, settings, mode, role)
     meta: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())
     return meta
 

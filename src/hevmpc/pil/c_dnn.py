@@ -96,8 +96,8 @@ static const int pil_dnn_feature_offset[{len(offsets)}] = {{{", ".join(map(str, 
 
 
 def python_dnn(vehicle: Vehicle, policy_dir: Path) -> NeuralPolicy:
-    """The Python policy the C port is checked against."""
-    return NeuralPolicy(vehicle, policy_dir=policy_dir)
+    """The Python policy the C port is checked against: the NumPy path (the in-process C is a port too)."""
+    return NeuralPolicy(vehicle, policy_dir=policy_dir, backend="numpy")
 
 
 def dnn_files(policy: NeuralPolicy, horizon: int) -> dict[str, str]:

@@ -17,7 +17,7 @@ _REGISTRY: dict[str, str] = {
     "ecms": "hevmpc.policies.ecms:EcmsPolicy",
     "aecms": "hevmpc.policies.aecms:AecmsPolicy",
     "nmpc": "hevmpc.policies.nmpc:NmpcPolicy",
-    "dnn": "hevmpc.policies.neural:NeuralPolicy",
+    "dnn": "hevmpc.policies.neural_full:dnn_policy",
     "dp": "hevmpc.dp.policy:dp_policy",
 }
 

@@ -2,9 +2,9 @@
 
 The paper's set (Section III, Eq. 9a) is ``soc`` and the previewed accelerations ``accel_0`` ...
 ``accel_{N-1}`` (m/s^2). Richer sets may add the step's scalars (``speed_mps``, ``accel_mps2``,
-``demand_torque_nm``, ``motor_speed_radps``, ``engine_speed_radps``) and other previewed fields
-(``speed_i``, ``demand_torque_i``, ``motor_speed_i``, ``engine_speed_i``, index i = 0 .. N-1,
-element 0 being this step). A feature vector is built in the order of the names, from an
+``demand_torque_nm``, ``motor_speed_radps``, ``engine_speed_radps``, ``engine_on_time_s``) and
+other previewed fields (``speed_i``, ``demand_torque_i``, ``motor_speed_i``, ``engine_speed_i``,
+index i = 0 .. N-1, element 0 being this step). A feature vector is built in the order of the names, from an
 observation (``FeatureExtractor``, the policy's per-step path) or from whole drives at once
 (``feature_matrix``, for datasets). Nothing here needs torch.
 """
@@ -30,8 +30,10 @@ SCALAR_FEATURES: dict[str, str] = {
     "demand_torque_nm": "demand_torque_nm",
     "motor_speed_radps": "motor_speed_radps",
     "engine_speed_radps": "engine_speed_radps",
+    "engine_on_time_s": "engine_on_time_s",
 }
-"""Feature name -> attribute of ``Observation``."""
+"""Feature name -> attribute of ``Observation`` (``engine_on_time_s``: how long the engine has
+run, 0 off; what a full-operation network needs to see the start it would cost)."""
 
 PREVIEW_FEATURES: dict[str, str] = {
     "accel": "accel_mps2",

@@ -132,6 +132,8 @@ class NmpcStep:
     """Full operation: the engine state asked for (None in the paper's)."""
     schedules: int = 0
     """Full operation: engine-state schedules whose NLP was solved this step."""
+    schedule: np.ndarray | None = None
+    """Full operation: the engine state of the plan over the horizon (None without a plan)."""
 
 
 class NmpcPolicy(Policy):
@@ -169,6 +171,8 @@ class NmpcPolicy(Policy):
             model=self.settings.model,
             smooth=self.settings.smooth_model,
         )
+        if solver is None and self.problem.full:
+            solver = self.settings.full.solver
         self.solver = NmpcSolver(self.problem, self.settings, solver)
         self._search = (
             ScheduleSearch(
@@ -273,7 +277,14 @@ class NmpcPolicy(Policy):
         self._plan, self._plan_age, self._schedule = solution, 0, schedule.engine_on
         self._guess = self.solver.warm_start(solution)
         return NmpcStep(
-            float(solution.u[0]), False, "ok", "nmpc", solution, bool(schedule.engine_on[0]), tried
+            float(solution.u[0]),
+            False,
+            "ok",
+            "nmpc",
+            solution,
+            bool(schedule.engine_on[0]),
+            tried,
+            schedule.engine_on,
         )
 
     def _guess_for(self, engine_on: np.ndarray) -> tuple[Guess | None, tuple[int, ...]]:
@@ -318,7 +329,9 @@ class NmpcPolicy(Policy):
                 plan_u = self._shifted_plan(obs.soc, stage) if stage.finite else None
                 if plan_u is not None:
                     self._age_plan()
-                    return NmpcStep(float(plan_u[0]), True, reason, "shifted-plan", solution, bool(eff[0]))
+                    return NmpcStep(
+                        float(plan_u[0]), True, reason, "shifted-plan", solution, bool(eff[0]), 0, eff
+                    )
         self._plan, self._guess, self._schedule = None, None, None
         d = self._rule.decide(obs)
         u = d.u if math.isfinite(d.u) else ENGINE_ONLY

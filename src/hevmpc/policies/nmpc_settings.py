@@ -107,6 +107,8 @@ class SqpSettings(_Frozen):
 class FullOperationSettings(_Frozen):
     """``[full]``: the engine-state schedules of full-hybrid operation (``hevmpc.policies.nmpc_full``)."""
 
+    solver: SolverName
+    """The solver in full operation (several NLPs a step: the compiled SQP by default)."""
     candidates: int = Field(ge=0)
     """NLPs solved per step: the cheapest schedules by the screening (0: every schedule, the
     exact enumeration)."""

@@ -1,0 +1,173 @@
+"""DNN-MPC in full-hybrid operation: a mode network and a split network (docs/learn.md, "Full
+operation").
+
+The NMPC's decision in full operation is partly discrete (engine on or off) and continuous (the
+split, u > 1 charging). One regression of both would average an engine-off and an engine-on
+answer where the NMPC's choice flips (behaviour cloning fails on such bimodal targets), so the
+policy folder holds two networks trained on the same samples and inputs, the current engine
+state among them (``engine_on_time_s``: how long the engine has run, so that the start a
+request would cost is visible):
+
+- the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
+  (1 on, 0 off; least squares, its output a score): on when its first output >= ``ON_THRESHOLD``;
+- the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
+  only and gives u.
+
+Safety layer, per step: standstill, engine off; braking, the plant's default (off once the
+minimum on-time allows: ``Decision.engine_on`` None); traction, the mode is made feasible (the
+engine stays on while the minimum on-time forbids a stop, and comes on where the motor alone
+cannot meet the demand within its torque and the battery's power bounds), and with the engine on
+u is kept within max(0, 1 - Tm_max/Td) .. min(Te_max, Td + Tgen)/Td and, if the battery could not
+take the motor's power there, moved to the nearest admissible engine torque on a grid. Inputs
+outside either network's training ranges (the split network's guard, box or distance) hand the
+step to the full-operation rule, counted as in the paper mode. Each forced mode is counted
+(``mode_overrides``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hevmpc.errors import InputError
+from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.ecms import FullCandidates
+from hevmpc.policies.features import FeatureExtractor
+from hevmpc.policies.network import Network
+from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.rule import RulePolicy
+from hevmpc.vehicle.vehicle import Vehicle
+
+MODE_DIR = "mode"
+"""The mode network's folder inside a full-operation policy folder."""
+ON_THRESHOLD = 0.5
+"""The mode network's first output at or above which the engine is asked on."""
+ENGINE_TORQUE_POINTS = 41
+"""Engine torques on which an inadmissible engine-on split is moved to the nearest admissible."""
+_STANDSTILL = Decision(0.0, engine_on=False)
+_BRAKING = Decision(0.0)
+_OFF = Decision(0.0, engine_on=False)
+
+
+def is_full_policy(policy_dir: str | Path) -> bool:
+    """Whether a policy folder holds a full-operation policy (a mode network beside the split)."""
+    return (Path(policy_dir) / MODE_DIR).is_dir()
+
+
+class FullNeuralPolicy(Policy):
+    """DNN-MPC of full operation (``--strategy dnn`` on a full-operation vehicle and policy)."""
+
+    name = "dnn"
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        policy_dir: str | Path | None = None,
+        horizon: int | None = None,
+        ood_margin: float | None = None,
+        allow_other_vehicle: bool = False,
+        ood: str | None = None,
+    ) -> None:
+        super().__init__(vehicle)
+        if vehicle.params.operation.mode != "full":
+            raise InputError(
+                f"{policy_dir}: a full-operation policy (mode network) needs a full-operation vehicle, "
+                f"not {vehicle.params.name!r}"
+            )
+        rule = RulePolicy(vehicle)
+        self.split = NeuralPolicy(
+            vehicle,
+            policy_dir,
+            horizon,
+            ood_margin,
+            fallback=rule,
+            allow_other_vehicle=allow_other_vehicle,
+            ood=ood,
+            backend="numpy",
+        )
+        self.policy_dir = self.split.policy_dir
+        self.mode = Network.load(self.policy_dir / MODE_DIR)
+        self._mode_features = FeatureExtractor(self.mode.features)
+        self._mode_x = np.empty(len(self.mode.features))
+        lo, hi = self.mode.widened_ranges(self.split.ood_margin)
+        self._mode_lo, self._mode_hi = lo, hi
+        self._rule = rule
+        self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
+        self.reset()
+
+    @property
+    def preview_steps(self) -> int:
+        """The previewed steps either network reads."""
+        return max(self.split.preview_steps, self._mode_features.preview_length, 1)
+
+    def reset(self) -> None:
+        """Zero the counts of a drive."""
+        self.split.reset()
+        self.mode_overrides = 0
+        """Traction steps whose engine state the safety layer changed from the network's."""
+        self.fallbacks = 0
+
+    def decide(self, obs: Observation) -> Decision:
+        """The mode network's engine state and the split network's u, made feasible."""
+        if not obs.moving:
+            return _STANDSTILL
+        if obs.demand_torque_nm <= 0.0:
+            return _BRAKING
+        x = self.split.features(obs, self.split._x)
+        xm = self._mode_features(obs, self._mode_x)
+        cause = None
+        if self.split.out_of_range(x) or not ((self._mode_lo <= xm) & (xm <= self._mode_hi)).all():
+            cause = "box"
+        elif self.split._distance is not None and self.split.distance_sq(x) > self.split.distance_threshold:
+            cause = "distance"
+        if cause is not None:
+            self.fallbacks += 1
+            self.split.fallbacks_by_cause[cause] += 1
+            d = self._rule.decide(obs)
+            return Decision(d.u, True, d.engine_on)
+        on = float(self.mode.forward(xm[None, :])[0, 0]) >= ON_THRESHOLD
+        off_ok, _ = self._c.engine_off(obs)  # the motor alone, and the minimum on-time
+        if not on and not off_ok:
+            self.mode_overrides += 1
+            on = True
+        if not on:
+            return _OFF
+        return Decision(self._safe_split(self.split.network_u0(x), obs), engine_on=True)
+
+    def _safe_split(self, u: float, obs: Observation) -> float:
+        """u within the engine-on range, at an engine torque the battery can take (else the
+        nearest admissible one on the grid)."""
+        td = obs.demand_torque_nm
+        te, _, _, ok = self._c.engine_on(obs)
+        want = u * td if u == u else float(te[-1])  # NaN: the engine's most
+        want = min(max(want, float(te[0])), float(te[-1]))
+        motor = float(self.vehicle.motor.power(td - want, obs.motor_speed_radps)) + self._c.accessory_w
+        p_lo, p_hi = self._c.plant.power_bounds_w(obs.soc)
+        if p_lo <= motor <= p_hi or not ok.any():  # admissible, or nothing is: the plant protects itself
+            return want / td
+        self.split.projections += 1
+        return float(te[int(np.argmin(np.where(ok, np.abs(te - want), np.inf)))]) / td
+
+    def describe(self) -> dict[str, object]:
+        """The split network's description, the mode network's and the counts."""
+        return {
+            **self.split.describe(),
+            "operation": "full",
+            "mode_network": {
+                "policy_dir": str(self.policy_dir / MODE_DIR),
+                "features": list(self.mode.features),
+                "hidden_layers": self.mode.hidden_layers,
+                "on_threshold": ON_THRESHOLD,
+            },
+            "out_of_range_fallbacks": self.fallbacks,
+            "mode_overrides": self.mode_overrides,
+        }
+
+
+def dnn_policy(vehicle: Vehicle, policy_dir: str | Path | None = None, **options: object) -> Policy:
+    """``--strategy dnn``: the full-operation policy where the folder holds a mode network, else
+    the paper operation's ``NeuralPolicy``."""
+    if policy_dir is not None and is_full_policy(policy_dir):
+        return FullNeuralPolicy(vehicle, policy_dir, **options)  # type: ignore[arg-type]
+    return NeuralPolicy(vehicle, policy_dir, **options)  # type: ignore[arg-type]

@@ -1,0 +1,107 @@
+"""DNN-MPC in full-hybrid operation (issue 16): the safety layer makes every mode feasible (any
+network, even a random one, drives with zero violations and overrides), the engine-state labels
+of a full-operation dataset, and a mode network trained beside the split network."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from tests.conftest import urban_cycle
+from tests.unit.test_full_strategies import assert_minimum_on_time
+
+from hevmpc.data.collect import CollectionConfig, collect, default_features
+from hevmpc.errors import InputError
+from hevmpc.learn.dataset import engine_names, load_dataset
+from hevmpc.learn.train import train_policy
+from hevmpc.policies import make_policy
+from hevmpc.policies.network import random_network
+from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.neural_full import MODE_DIR, FullNeuralPolicy
+from hevmpc.sim.simulator import simulate
+from hevmpc.vehicle.registry import resolve_vehicle
+from hevmpc.vehicle.vehicle import Vehicle
+
+HORIZON = 10
+
+
+@pytest.fixture(scope="module")
+def full() -> Vehicle:
+    return resolve_vehicle("full")
+
+
+def random_full_policy(folder, full: Vehicle, seed: int, mode_bias: float = 0.0):
+    """A policy folder with random split and mode networks over wide input ranges."""
+    names = default_features(HORIZON, full=True)
+    ranges = np.array([[0.0, 1.0] if n == "soc" else [-1e4, 1e4] for n in names])
+    rng = np.random.default_rng(seed)
+    info = {"vehicle": {"name": full.params.name, "content_sha256": full.content_hash}}
+    random_network(names, HORIZON, (8,), ranges, rng, info).save(folder)
+    mode = random_network(names, HORIZON, (8,), ranges, rng, info)
+    mode = type(mode)(**{**mode.__dict__, "y_center": np.full(HORIZON, 0.5 + mode_bias)})
+    (folder / MODE_DIR).mkdir()
+    mode.save(folder / MODE_DIR)
+    return folder
+
+
+@pytest.mark.parametrize(("seed", "bias"), [(1, 0.0), (2, 0.6), (3, -0.6)])
+def test_any_network_drives_feasibly(tmp_path, full, urban, seed, bias):
+    """Random networks (engine mostly on, mostly off, or either): the safety layer keeps every
+    request admissible, so the plant overrides nothing."""
+    folder = random_full_policy(tmp_path, full, seed, bias)
+    policy = make_policy("dnn", full, policy_dir=folder)
+    assert isinstance(policy, FullNeuralPolicy)
+    t = simulate(urban, policy, soc0=0.6)
+    s = t.summary()
+    assert s["constraint_violations"] == 0 and s["overrides"] == 0
+    assert not t["engine_on"][t["speed_mps"] <= 0].any()
+    assert_minimum_on_time(t, full)
+    traction = (t["demand_torque_nm"] > 0) & (t["speed_mps"] > 0)
+    assert np.allclose(
+        t["u"][traction & t["engine_on"]], t["u_request"][traction & t["engine_on"]], atol=1e-9
+    )
+    if bias < 0:  # a network that asks for the engine off is overruled where the motor cannot drive
+        assert policy.describe()["mode_overrides"] > 0
+
+
+def test_a_full_policy_needs_a_full_vehicle(tmp_path, full):
+    folder = random_full_policy(tmp_path, full, 4)
+    with pytest.raises(InputError, match="full-operation vehicle"):
+        FullNeuralPolicy(resolve_vehicle("paper"), folder, allow_other_vehicle=True)
+    assert isinstance(make_policy("dnn", full, policy_dir=folder), FullNeuralPolicy)
+
+
+def test_paper_policies_stay_paper(tmp_path, full):
+    folder = random_full_policy(tmp_path, full, 5)
+    import shutil
+
+    shutil.rmtree(folder / MODE_DIR)
+    assert isinstance(make_policy("dnn", full, policy_dir=folder), NeuralPolicy)
+
+
+@pytest.mark.slow
+def test_collect_and_train_in_full_operation(tmp_path, full):
+    """A full-operation dataset labels the plan's engine state (0/1 beside u, the engine-on time an
+    input), and training writes a mode network that the policy drives with."""
+    drives = [urban_cycle(150, peak, f"urban-{i}") for i, peak in enumerate((14.0, 17.0, 20.0))]
+    config = CollectionConfig(soc0=[0.6], min_samples=100, horizon=HORIZON, seed=1)
+    collect(drives, config, tmp_path / "data", vehicle=full)
+    data = load_dataset(tmp_path / "data")
+    assert data.engine_targets is not None and set(np.unique(data.engine_targets)) == {0.0, 1.0}
+    assert "engine_on_time_s" in data.features
+    # a sample's plan starts with the engine state the NMPC asked for: off means u has no effect
+    off = data.engine_targets[:, 0] == 0.0
+    assert off.any() and (data.targets[off, 0] == 0.0).all()
+    meta = train_policy(tmp_path / "data", tmp_path / "policy", quick=True)
+    assert meta["operation"] == "full" and 0.0 <= meta["mode_test_agreement"] <= 1.0
+    mode_meta = json.loads((tmp_path / "policy" / MODE_DIR / "policy.json").read_text())
+    assert mode_meta["training_data"]["samples"] == data.n_samples
+    t = simulate(drives[1], make_policy("dnn", full, policy_dir=tmp_path / "policy"), soc0=0.6)
+    assert t.summary()["constraint_violations"] == 0
+    with pytest.raises(InputError, match="paper operation only"):
+        train_policy(tmp_path / "data", tmp_path / "policy2", quick=True, dagger=1)
+
+
+def test_engine_columns_are_named_by_step():
+    assert engine_names(3) == ["engine_on_0", "engine_on_1", "engine_on_2"]
