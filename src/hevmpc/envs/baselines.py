@@ -18,8 +18,9 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat
 
+import gymnasium as gym
 import numpy as np
 
 from hevmpc.cycles.cycle import Cycle
@@ -64,6 +65,9 @@ PPO_DEFAULTS: dict[str, Any] = {
 }
 """PPO's settings: SB3's defaults (those of its MuJoCo benchmarks)."""
 
+SOC_REF = DEFAULT_SOC0
+"""The SOC the training shaping restores towards (the scoring's initial SOC)."""
+
 TD3_ACTION_NOISE_STD = 0.1
 """TD3's Gaussian exploration noise, in units of the action's half range (the TD3 paper's 0.1)."""
 
@@ -85,6 +89,9 @@ class BaselineSettings:
     """The observation's preview, N steps counting the current one."""
     train_soc0: tuple[float, float] = TRAIN_SOC0_RANGE
     """The range of a training episode's initial SOC."""
+    soc_restoring_g: float = 0.0
+    """Training only: the slope, g per unit SOC^2, of a potential-based shaping of the reward
+    towards ``SOC_REF`` (``SocRestoringShaping``); 0: the environment's reward as it is."""
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     """Overrides of the algorithm's defaults (``OFF_POLICY_DEFAULTS``, ``PPO_DEFAULTS``)."""
 
@@ -94,6 +101,36 @@ class BaselineSettings:
             raise InputError(f"algo {self.algo!r}: one of {', '.join(ALGORITHMS)}")
         if self.steps < 1:
             raise InputError(f"steps {self.steps}: at least 1")
+
+
+class SocRestoringShaping(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
+    """Adds ``phi(soc_next) - phi(soc)`` to each step's reward, ``phi(s) = -slope/2 (s - ref)^2``:
+    the step's SOC price rises by ``slope (ref - s)`` below the reference and falls above it, the
+    NMPC's restoring slope (docs/dp.md) as a shaping of the training reward. Over an episode the
+    terms add up to ``phi(s_final) - phi(s_0)``; the policy is scored on the environment's own
+    reward (``evaluate``)."""
+
+    def __init__(self, env: gym.Env[np.ndarray, np.ndarray], slope_g: float, soc_ref: float = SOC_REF):
+        super().__init__(env)
+        self.slope_g, self.soc_ref = float(slope_g), float(soc_ref)
+        self._soc = soc_ref
+
+    def _phi(self, soc: float) -> float:
+        return -0.5 * self.slope_g * (soc - self.soc_ref) ** 2
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset the wrapped environment and remember its initial SOC."""
+        obs, info = self.env.reset(**kwargs)
+        self._soc = float(info["soc"])
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """The wrapped step, its reward shaped (class docstring)."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        soc_next = float(info["soc"])
+        shaped = float(reward) + self._phi(soc_next) - self._phi(self._soc)
+        self._soc = soc_next
+        return obs, shaped, terminated, truncated, info
 
 
 @dataclass
@@ -152,14 +189,12 @@ def train_baseline(
     drive_set: str | Sequence[str | Path | Cycle] = list(drives) if not isinstance(drives, str) else drives
 
     def make_env() -> Monitor:
-        return Monitor(
-            HevEnergyEnv(
-                vehicle=settings.vehicle,
-                cycles=drive_set,
-                horizon=settings.horizon,
-                soc0=settings.train_soc0,
-            )
+        env: gym.Env[np.ndarray, np.ndarray] = HevEnergyEnv(
+            vehicle=settings.vehicle, cycles=drive_set, horizon=settings.horizon, soc0=settings.train_soc0
         )
+        if settings.soc_restoring_g:
+            env = SocRestoringShaping(env, settings.soc_restoring_g)
+        return Monitor(env)
 
     ppo = settings.algo == "ppo"
     venv = VecNormalize(DummyVecEnv([make_env]), norm_obs=True, norm_reward=ppo, gamma=0.99)
