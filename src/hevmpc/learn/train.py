@@ -240,13 +240,20 @@ def _train_full(
     samples, the mode network on the plan's engine state of every sample, the same inputs and
     structure search; the mode network goes into ``mode/``."""
     from hevmpc.outputs import atomic_output_dir
-    from hevmpc.policies.neural_full import MODE_DIR, ON_THRESHOLD
+    from hevmpc.policies.neural_full import MODE_DIR, ON_THRESHOLD, SPLIT_TARGET
 
     assert dataset.engine_targets is not None
     on = dataset.engine_targets[:, 0] == 1.0
     if on.all() or not on.any():
         raise InputError(f"{dataset.path}: the engine is {'on' if on.all() else 'off'} in every sample")
-    split_data = dataset.rows(on)
+    demand = [f"demand_torque_{i}" for i in range(dataset.horizon)]
+    missing = [name for name in demand if name not in dataset.features]
+    if missing:
+        raise InputError(f"{dataset.path}: full operation trains the engine torque: needs input {missing[0]}")
+    # the split as engine torque, Te = u Td: u = Te/Td is unbounded where Td is small and the
+    # engine charges (the policy divides by the step's Td again)
+    td = dataset.inputs[:, [dataset.features.index(name) for name in demand]]
+    split_data = replace(dataset, targets=dataset.targets * td).rows(on)
     mode_data = replace(dataset, targets=dataset.engine_targets)
     with progress_bar(
         2 * training_budget(settings), label="training (split, mode)", unit="epochs", enabled=progress
@@ -256,7 +263,12 @@ def _train_full(
     x_test, y_test = select_inputs(mode_data, settings).subset(mode.split.test)
     agreement = float(np.mean((mode.network.forward(x_test)[:, 0] >= ON_THRESHOLD) == (y_test[:, 0] == 1.0)))
     with atomic_output_dir(out, force=force) as tmp:
-        extra = {"operation": "full", "mode_network": MODE_DIR, "mode_test_agreement": agreement}
+        extra = {
+            "operation": "full",
+            "mode_network": MODE_DIR,
+            "mode_test_agreement": agreement,
+            "split_target": SPLIT_TARGET,
+        }
         write_policy(tmp, split_data, settings, result, extra)
         (tmp / MODE_DIR).mkdir()
         role = {"role": "engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= 0.5"}

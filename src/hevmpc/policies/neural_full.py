@@ -9,9 +9,11 @@ state among them (``engine_on_time_s``: how long the engine has run, so that the
 request would cost is visible):
 
 - the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
-  (1 on, 0 off; least squares, its output a score): on when its first output >= ``ON_THRESHOLD``;
+  (1 on, 0 off; least squares, its output a score): the engine is asked on when its first output
+  is at least ``ON_THRESHOLD`` with a hysteresis (``HYSTERESIS``) about the current state;
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
-  only and gives u.
+  only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
+  engine charges). The engine-on time input is clamped into its training range.
 
 Safety layer, per step: standstill, engine off; braking, the plant's default (off once the
 minimum on-time allows: ``Decision.engine_on`` None); traction, the mode is made feasible (the
@@ -42,7 +44,16 @@ from hevmpc.vehicle.vehicle import Vehicle
 MODE_DIR = "mode"
 """The mode network's folder inside a full-operation policy folder."""
 ON_THRESHOLD = 0.5
-"""The mode network's first output at or above which the engine is asked on."""
+"""The mode network's first output at or above which the engine is asked on (from off)."""
+HYSTERESIS = 0.2
+"""A running engine is asked off only below ``ON_THRESHOLD - HYSTERESIS``, a stopped one on only
+at or above ``ON_THRESHOLD + HYSTERESIS``: a score near the threshold keeps the state (each wrong
+stop costs a start)."""
+SPLIT_TARGET = "engine_torque_nm"
+"""What the split network gives: the engine torque Te (u = Te / Td)."""
+ENGINE_TIME_FEATURE = "engine_on_time_s"
+"""Clamped into its training range before either network or guard sees it: past the longest
+run in the data only "running for long" matters."""
 ENGINE_TORQUE_POINTS = 41
 """Engine torques on which an inadmissible engine-on split is moved to the nearest admissible."""
 _STANDSTILL = Decision(0.0, engine_on=False)
@@ -94,7 +105,18 @@ class FullNeuralPolicy(Policy):
         self._mode_lo, self._mode_hi = lo, hi
         self._rule = rule
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
+        self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
+        self._split_time = self._time_clamp(self.split.network)
+        self._mode_time = self._time_clamp(self.mode)
         self.reset()
+
+    @staticmethod
+    def _time_clamp(network: Network) -> tuple[int, float, float]:
+        """(index, low, high) of the engine-time input in ``network``'s training range (-1: none)."""
+        if ENGINE_TIME_FEATURE not in network.features:
+            return -1, 0.0, 0.0
+        i = network.features.index(ENGINE_TIME_FEATURE)
+        return i, float(network.input_ranges[i, 0]), float(network.input_ranges[i, 1])
 
     @property
     def preview_steps(self) -> int:
@@ -116,6 +138,9 @@ class FullNeuralPolicy(Policy):
             return _BRAKING
         x = self.split.features(obs, self.split._x)
         xm = self._mode_features(obs, self._mode_x)
+        for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
+            if i >= 0:
+                vec[i] = min(max(vec[i], lo), hi)
         cause = None
         if self.split.out_of_range(x) or not ((self._mode_lo <= xm) & (xm <= self._mode_hi)).all():
             cause = "box"
@@ -126,14 +151,18 @@ class FullNeuralPolicy(Policy):
             self.split.fallbacks_by_cause[cause] += 1
             d = self._rule.decide(obs)
             return Decision(d.u, True, d.engine_on)
-        on = float(self.mode.forward(xm[None, :])[0, 0]) >= ON_THRESHOLD
+        score = float(self.mode.forward(xm[None, :])[0, 0])
+        running = obs.engine_on_time_s > 0.0
+        on = score >= ON_THRESHOLD - HYSTERESIS if running else score >= ON_THRESHOLD + HYSTERESIS
         off_ok, _ = self._c.engine_off(obs)  # the motor alone, and the minimum on-time
         if not on and not off_ok:
             self.mode_overrides += 1
             on = True
         if not on:
             return _OFF
-        return Decision(self._safe_split(self.split.network_u0(x), obs), engine_on=True)
+        out = self.split.network_u0(x)
+        u = out / obs.demand_torque_nm if self._torque_target else out
+        return Decision(self._safe_split(u, obs), engine_on=True)
 
     def _safe_split(self, u: float, obs: Observation) -> float:
         """u within the engine-on range, at an engine torque the battery can take (else the

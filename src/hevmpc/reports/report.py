@@ -281,6 +281,41 @@ def timing_table(results: list[dict[str, Any]], pil: dict[str, Any] | None) -> T
     )
 
 
+def operations_table(by_operation: dict[str, list[dict[str, Any]]]) -> Table:
+    """Two studies side by side (paper and full operation: ``tools/compare_operations.py``): per
+    drive set and strategy, the mean gap to the DP at equal final SOC, the mean fuel, engine starts
+    per km and the median decision time of each study's own runs."""
+    rows: list[list[Any]] = []
+    mains = {op: main_runs(results) for op, results in by_operation.items()}
+    strategies = sorted({r["strategy"] for runs in mains.values() for r in runs}, key=_order)
+    for drive_set in SET_ORDER:
+        for st in strategies:
+            row: list[Any] = [drive_set, st]
+            for runs_all in mains.values():
+                runs = [r for r in runs_all if r["set"] == drive_set and r["strategy"] == st]
+                if not runs:
+                    row += ["-"] * 4
+                    continue
+                gaps = [g for g in (_gap(r) for r in runs) if g is not None]
+                row += [
+                    _fmt(float(np.mean(gaps)) if gaps else None, "+.2f"),
+                    f"{np.mean([r['fuel_kg'] for r in runs]):.4f}",
+                    f"{np.mean([r['engine_starts_per_km'] for r in runs]):.2f}",
+                    f"{np.median([r['compute_us']['median'] for r in runs]):.1f}",
+                ]
+            if any(c != "-" for c in row[2:]):
+                rows.append(row)
+    columns = ("vs DP eq. %", "fuel kg", "starts/km", "median us")
+    header = ["set", "strategy", *(f"{op}: {c}" for op in by_operation for c in columns)]
+    return Table(
+        "Paper and full operation side by side",
+        header,
+        rows,
+        "Each operation against its own DP (paper: SOC only; full: SOC x engine state) held to each run's "
+        "final SOC; means over the drive set's runs, decision time the median of the runs' medians (host).",
+    )
+
+
 def hyperparameter_table(policy: dict[str, Any] | None) -> Table | None:
     """Table I: the network's hyper-parameters as the structure search found them."""
     if policy is None:
