@@ -9,7 +9,7 @@ would do there:
    ``NeuralPolicy``, safety layer and guard as deployed) on every drive from every ``[dagger]
    soc0``; at each step with positive demand while moving (the steps the collector samples) ask
    the NMPC for its optimal sequence at that observation (``NmpcPolicy.step``, warm-started along
-   the network's trajectory; ``nmpc_sample`` is the collector's labelling too). Aggregate these
+   the network's trajectory; ``nmpc_sample``: as the collector records a solve). Aggregate these
    samples with the dataset and every earlier round's, and retrain from fresh (seeded) weights
    on the structure network 0 chose: network r.
 2. Every network is also rolled out without labels once trained, so each round reports its
@@ -70,7 +70,7 @@ class Expert:
 
 def nmpc_sample(step: Any, horizon: int) -> tuple[NDArray[np.float64], str, float]:
     """The sample of one NMPC step (``NmpcStep``): its optimal sequence (NaN when there is no
-    solution), status and solve time in us. The collector's labelling and DAgger's."""
+    solution), status and solve time in us, as ``hevmpc.data.collect`` records a solve."""
     solution = step.solution
     if solution is None:
         return np.full(horizon, np.nan), str(step.reason), 0.0
