@@ -9,14 +9,16 @@ state among them (``engine_on_time_s``: how long the engine has run, so that the
 request would cost is visible):
 
 - the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
-  (1 on, 0 off; least squares, its output a score): the engine is asked on when its first output
-  is at least ``ON_THRESHOLD`` with a hysteresis (``HYSTERESIS``) about the current state;
+  (1 on, 0 off; least squares, its output a score): a stopped engine is asked on when its first
+  output is at least ``START_AT``, a running one off below ``STOP_BELOW``;
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
   only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
   engine charges). The engine-on time input is clamped into its training range.
 
-Safety layer, per step: standstill, engine off; braking, the plant's default (off once the
-minimum on-time allows: ``Decision.engine_on`` None); traction, the mode is made feasible (the
+Safety layer, per step: standstill, engine off; braking (not in the networks' data: the NMPC is
+recorded where the demand is positive), ECMS's break-even rule: a running engine idles on until
+its idle fuel would reach a start's (10 s), then stops (without it every braking phase stopped
+the engine and cost a start: twice the NMPC's starts); traction, the mode is made feasible (the
 engine stays on while the minimum on-time forbids a stop, and comes on where the motor alone
 cannot meet the demand within its torque and the battery's power bounds), and with the engine on
 u is kept within max(0, 1 - Tm_max/Td) .. min(Te_max, Td + Tgen)/Td and, if the battery could not
@@ -39,16 +41,23 @@ from hevmpc.policies.features import FeatureExtractor
 from hevmpc.policies.network import Network
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.rule import RulePolicy
+from hevmpc.vehicle.plant import TIME_TOLERANCE_S
 from hevmpc.vehicle.vehicle import Vehicle
 
 MODE_DIR = "mode"
 """The mode network's folder inside a full-operation policy folder."""
 ON_THRESHOLD = 0.5
-"""The mode network's first output at or above which the engine is asked on (from off)."""
-HYSTERESIS = 0.2
-"""A running engine is asked off only below ``ON_THRESHOLD - HYSTERESIS``, a stopped one on only
-at or above ``ON_THRESHOLD + HYSTERESIS``: a score near the threshold keeps the state (each wrong
-stop costs a start)."""
+"""The score that separates on from off in training's agreement figure."""
+START_AT = 0.7
+"""A stopped engine is asked on when the mode network's first output is at least this."""
+STOP_BELOW = 0.9
+"""A running engine (past its minimum on-time) is asked off when the output is below this. The
+NMPC stops a running engine on 3 % of the steps it could, and there the network's score has a
+median of 0.86 (against 1.01 where it runs on): at 0.5 the engine hardly stopped and charged
+(route-trained-01 +17.3 %, 7 starts against the NMPC's 16). Measured (start / stop thresholds,
+gap to the DP on route-trained-01 and -untrained-01): 0.5 / 0.5 +17.3 / +13.2 %, 0.5 / 0.9
++8.0 / +5.4 %, 0.7 / 0.9 +7.6 / +4.2 %, 0.85 / 0.9 +7.8 / +4.1 %, 0.7 / 0.95 +7.8 / +6.4 %,
+0.85 / 0.95 +7.2 / +4.4 % (docs/learn.md, "Full operation")."""
 SPLIT_TARGET = "engine_torque_nm"
 """What the split network gives: the engine torque Te (u = Te / Td)."""
 ENGINE_TIME_FEATURE = "engine_on_time_s"
@@ -58,6 +67,7 @@ ENGINE_TORQUE_POINTS = 41
 """Engine torques on which an inadmissible engine-on split is moved to the nearest admissible."""
 _STANDSTILL = Decision(0.0, engine_on=False)
 _BRAKING = Decision(0.0)
+_KEPT_ON = Decision(0.0, engine_on=True)
 _OFF = Decision(0.0, engine_on=False)
 
 
@@ -105,6 +115,9 @@ class FullNeuralPolicy(Policy):
         self._mode_lo, self._mode_hi = lo, hi
         self._rule = rule
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
+        self._dt = float(vehicle.sample_time_s)
+        self.start_at, self.stop_below = START_AT, STOP_BELOW
+        self._break_even_s = self._c.break_even_idle_s
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
         self._mode_time = self._time_clamp(self.mode)
@@ -126,6 +139,7 @@ class FullNeuralPolicy(Policy):
     def reset(self) -> None:
         """Zero the counts of a drive."""
         self.split.reset()
+        self._braking_idle_s = 0.0
         self.mode_overrides = 0
         """Traction steps whose engine state the safety layer changed from the network's."""
         self.fallbacks = 0
@@ -135,7 +149,14 @@ class FullNeuralPolicy(Policy):
         if not obs.moving:
             return _STANDSTILL
         if obs.demand_torque_nm <= 0.0:
+            # braking: a running engine idles on until its idle fuel would reach a start's (the
+            # break-even rule of ECMS in full operation), then stops; a stopped one stays off
+            if obs.engine_on_time_s > 0.0:
+                self._braking_idle_s += self._dt
+                if self._braking_idle_s <= self._break_even_s + TIME_TOLERANCE_S:
+                    return _KEPT_ON
             return _BRAKING
+        self._braking_idle_s = 0.0
         x = self.split.features(obs, self.split._x)
         xm = self._mode_features(obs, self._mode_x)
         for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
@@ -153,7 +174,7 @@ class FullNeuralPolicy(Policy):
             return Decision(d.u, True, d.engine_on)
         score = float(self.mode.forward(xm[None, :])[0, 0])
         running = obs.engine_on_time_s > 0.0
-        on = score >= ON_THRESHOLD - HYSTERESIS if running else score >= ON_THRESHOLD + HYSTERESIS
+        on = score >= self.stop_below if running else score >= self.start_at
         off_ok, _ = self._c.engine_off(obs)  # the motor alone, and the minimum on-time
         if not on and not off_ok:
             self.mode_overrides += 1
