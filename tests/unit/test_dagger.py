@@ -12,6 +12,7 @@ from tests.conftest import urban_cycle
 
 from hevmpc.cli import main
 from hevmpc.data.collect import CollectionConfig, Episode, run_episode
+from hevmpc.errors import InputError
 from hevmpc.learn.config import default_train_config
 from hevmpc.learn.dagger import (
     EPISODE_BASE,
@@ -229,3 +230,31 @@ def test_first_action_weight_scales_u0_s_normalisation_only(data_dir, tmp_path):
     np.testing.assert_allclose(weighted["y_gain"][0], 3.0 * plain["y_gain"][0])
     np.testing.assert_array_equal(weighted["y_gain"][1:], plain["y_gain"][1:])
     np.testing.assert_array_equal(weighted["y_center"], plain["y_center"])
+
+
+def test_an_interrupted_run_resumes_after_its_last_complete_round(data_dir, tmp_path):
+    import signal
+
+    from hevmpc.interrupts import Interrupted
+
+    dataset = load_dataset(data_dir)
+    expert = dagger_expert(dataset, None, None)
+    labels: list[str] = []
+
+    def stop_in_round_1(data, config, split, label):
+        labels.append(label)
+        if len(labels) == 2:
+            raise Interrupted(signal.SIGINT)
+        return fit(data, config, split, label)
+
+    with pytest.raises(Interrupted):
+        run_dagger(dataset, tiny(1), DRIVES, expert, tmp_path, train=stop_in_round_1, write=write_policy)
+    assert (tmp_path / "round-00" / "round.json").exists()
+    assert not (tmp_path / "round-01" / "round.json").exists()
+    lines: list[str] = []
+    outcome = run_dagger(
+        dataset, tiny(1), DRIVES, expert, tmp_path, train=fit, write=write_policy, log=lines.append
+    )
+    assert "kept from an earlier run" in lines[0] and [r["round"] for r in outcome.rounds] == [0, 1]
+    with pytest.raises(InputError, match="other inputs or settings"):  # another K: not mixed in
+        run_dagger(dataset, tiny(2), DRIVES, expert, tmp_path, train=fit, write=write_policy)
