@@ -319,7 +319,7 @@ class NmpcPolicy(Policy):
             pv = obs.preview
             moving = pv.moving.astype(bool)
             driving = moving & (pv.demand_torque_nm > 0)
-            off_ok = driving & (pv.demand_torque_nm <= pv.motor_max_torque_nm)
+            off_ok, _ = search.motor_alone(obs)
             on_now = obs.engine_on_time_s > 0.0
             hold = search.hold_steps(obs.engine_on_time_s)
             eff = shifted & moving

@@ -160,12 +160,7 @@ class ScheduleSearch:
         v = self.vehicle
         p_lo, p_hi = self.plant.power_bounds_w(soc)
         lam = float(self.lam(soc))
-        # the motor alone
-        off_power = (
-            np.asarray(v.motor.power(np.where(driving, td, 0.0), pv.motor_speed_radps)) + self.accessory_w
-        )
-        off_ok = (td <= pv.motor_max_torque_nm) & (off_power >= p_lo) & (off_power <= p_hi)
-        off_ok &= driving
+        off_ok, off_power = self.motor_alone(obs)
         c_off = np.where(off_ok, lam * (self._soc_next(soc, off_power) - soc), np.inf)
         # the engine on at a grid of engine torques
         te_lo = np.maximum(0.0, td - pv.motor_max_torque_nm)
@@ -195,6 +190,18 @@ class ScheduleSearch:
                 out.append(replace(schedule, screen_cost_g=screen))
         out.sort(key=lambda s: s.screen_cost_g)
         return out
+
+    def motor_alone(self, obs: Observation) -> tuple[BoolArray, FloatArray]:
+        """Per step of the preview: whether the motor alone can drive it (traction steps within its
+        torque and the battery's power bounds at the current SOC), and the battery power it draws."""
+        pv = obs.preview
+        td = pv.demand_torque_nm
+        driving = pv.moving.astype(bool) & (td > 0)
+        p_lo, p_hi = self.plant.power_bounds_w(obs.soc)
+        power = np.asarray(self.vehicle.motor.power(np.where(driving, td, 0.0), pv.motor_speed_radps))
+        power = power + self.accessory_w
+        ok = driving & (td <= pv.motor_max_torque_nm) & (power >= p_lo) & (power <= p_hi)
+        return ok, power
 
     def _soc_next(self, soc: float, power_w: FloatArray) -> FloatArray:
         return np.asarray(self.model.soc_next(np.full_like(power_w, soc), power_w), dtype=float)
