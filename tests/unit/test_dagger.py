@@ -70,7 +70,7 @@ def tiny(rounds: int):
                     "trainings_per_structure": 1,
                 }
             ),
-            "training": c.training.model_copy(update={"max_epochs": 5}),
+            "training": c.training.model_copy(update={"max_epochs": 5, "first_action_weight": 1.0}),
             "dagger": c.dagger.model_copy(update={"rounds": rounds, "workers": 1, "dp_reference": False}),
         }
     )
