@@ -88,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-cycles", default="untrained", help="drive set scored on")
     parser.add_argument("--out", type=Path, required=True, help="folder for results.json/.csv and the model")
     parser.add_argument(
+        "--soc-price-g", type=float, default=None, help="training reward's SOC price, g per unit SOC"
+    )
+    parser.add_argument(
         "--soc-restoring-g", type=float, default=0.0, help="training reward's SOC shaping, g per unit SOC^2"
     )
     parser.add_argument("--verbose", action="store_true", help="SB3's training log on stdout")
@@ -100,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         vehicle=args.operation,
         train_cycles=args.train_cycles,
+        soc_price_g=args.soc_price_g,
         soc_restoring_g=args.soc_restoring_g,
     )
     trained = train_baseline(settings, verbose=1 if args.verbose else 0)

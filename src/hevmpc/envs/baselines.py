@@ -89,6 +89,9 @@ class BaselineSettings:
     """The observation's preview, N steps counting the current one."""
     train_soc0: tuple[float, float] = TRAIN_SOC0_RANGE
     """The range of a training episode's initial SOC."""
+    soc_price_g: float | None = None
+    """Training only: the environment's ``soc_price_g`` (g per unit SOC; None: its default, the
+    paper operation's co-state 292.2; the ``full`` vehicle's DP co-state is 392.2, docs/nmpc.md)."""
     soc_restoring_g: float = 0.0
     """Training only: the slope, g per unit SOC^2, of a potential-based shaping of the reward
     towards ``SOC_REF`` (``SocRestoringShaping``); 0: the environment's reward as it is."""
@@ -190,7 +193,11 @@ def train_baseline(
 
     def make_env() -> Monitor:
         env: gym.Env[np.ndarray, np.ndarray] = HevEnergyEnv(
-            vehicle=settings.vehicle, cycles=drive_set, horizon=settings.horizon, soc0=settings.train_soc0
+            vehicle=settings.vehicle,
+            cycles=drive_set,
+            horizon=settings.horizon,
+            soc0=settings.train_soc0,
+            soc_price_g=settings.soc_price_g,
         )
         if settings.soc_restoring_g:
             env = SocRestoringShaping(env, settings.soc_restoring_g)
