@@ -28,8 +28,9 @@ def train_command(
         int | None,
         typer.Option(
             "--dagger",
-            help="DAgger rounds K after the first training (default: [dagger] rounds of the settings): "
-            "roll the network out on --drives, label its states with the NMPC, aggregate, retrain.",
+            help="DAgger rounds K after the first training (default: the settings' dagger.rounds, 1, "
+            "when --drives is given, else 0): roll the network out on --drives, label its states "
+            "with the NMPC, aggregate, retrain.",
         ),
     ] = None,
     drives: Annotated[
