@@ -70,5 +70,11 @@ def train_command(
         for r in (meta.get("dagger") or {}).get("per_round", []):
             typer.echo(
                 f"  DAgger round {r['round']}: closed loop vs NMPC fuel {r['fuel_gap_pct']:+.3f} % "
-                f"(SOC-corrected {r['fuel_gap_soc_corrected_pct']:+.3f} %), {r['samples']} samples"
+                f"(SOC-corrected {r['fuel_gap_soc_corrected_pct']:+.3f} %"
+                + (
+                    f", vs DP eq. {r['vs_dp_eq_gap_points']:+.3f} points"
+                    if "vs_dp_eq_gap_points" in r
+                    else ""
+                )
+                + f"), {r['samples']} samples"
             )
