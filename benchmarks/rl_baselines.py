@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--soc-restoring-g", type=float, default=0.0, help="training reward's SOC shaping, g per unit SOC^2"
     )
+    parser.add_argument("--gamma", type=float, default=None, help="discount (default: the algorithm's 0.99)")
     parser.add_argument("--verbose", action="store_true", help="SB3's training log on stdout")
     args = parser.parse_args(argv)
 
@@ -105,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         train_cycles=args.train_cycles,
         soc_price_g=args.soc_price_g,
         soc_restoring_g=args.soc_restoring_g,
+        hyperparameters={} if args.gamma is None else {"gamma": args.gamma},
     )
     trained = train_baseline(settings, verbose=1 if args.verbose else 0)
     result = score_baseline(trained, args.eval_cycles)
