@@ -247,6 +247,9 @@ def test_evaluation_workers_end_with_their_parent(start, tmp_path):
     script.write_text(_FAKE_EVALUATION)
     run = start(sys.executable, str(script))
     run.wait_for(lambda: len(run.children()) >= 2, 30, "two workers")
+    # a SIGTERM landing while the pool is still forking its workers can be lost in CPython (2 of 10
+    # runs under load): signal once the workers are up, as the study test below does
+    time.sleep(1.0)
     rc, err, seconds = run.stop(signal.SIGTERM)
     assert rc == 143 and seconds < STOP_WITHIN_S, err  # not 60 s: the workers are not waited for
     assert _left_running(run) == []
