@@ -129,3 +129,18 @@ def test_a_stage_resumes_from_its_scratch_after_an_interrupt(tmp_path):
     assert seen == [[], ["part-0"]]
     assert (tmp_path / "stages" / "collect" / "out.txt").read_text() == "part-0"
     assert not list((tmp_path / "stages").glob(".collect.work-*"))
+
+
+def test_the_full_hybrid_study_ships_and_refuses_the_paper_lambda(tmp_path):
+    """``--config full_hybrid`` is the default study on the full vehicle; the averaged-drive lambda
+    is the paper operation's DP and is refused there, naming the key."""
+    full = load_study("full_hybrid")
+    assert full.vehicle == "full" and full.dp.lambda_method == "costate" and not full.pil.enabled
+    assert full.drives == load_study().drives and full.collect == load_study().collect
+    from importlib import resources
+
+    text = resources.files("hevmpc.experiments").joinpath("full_hybrid.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace('lambda_method = "costate"', 'lambda_method = "average_drive"'))
+    with pytest.raises(InputError, match="lambda_method"):
+        load_study(path)
