@@ -365,6 +365,14 @@ class NeuralPolicy(Policy):
                 return True
         return False
 
+    def ood_cause(self, x: np.ndarray) -> str | None:
+        """Why the features ``x`` are out of distribution (``box``, ``distance``), or None."""
+        if self.out_of_range(x):
+            return "box"
+        if self._distance is not None and self.distance_sq(x) > self.distance_threshold:
+            return "distance"
+        return None
+
     def decide(self, obs: Observation) -> Decision:
         """The network's u(k), or the rule's (a fallback) if a feature is out of range, through the
         safety layer. Braking and standstill: engine only, without the network."""
@@ -385,11 +393,7 @@ class NeuralPolicy(Policy):
         if not obs.moving or obs.demand_torque_nm <= 0.0:
             return _ENGINE_ONLY
         x = self.features(obs, self._x)
-        cause = None
-        if self.out_of_range(x):
-            cause = "box"
-        elif self._distance is not None and self.distance_sq(x) > self.distance_threshold:
-            cause = "distance"
+        cause = self.ood_cause(x)
         if cause is not None:
             self.fallbacks += 1
             self.fallbacks_by_cause[cause] += 1

@@ -162,11 +162,8 @@ class FullNeuralPolicy(Policy):
         for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
             if i >= 0:
                 vec[i] = min(max(vec[i], lo), hi)
-        cause = None
-        if self.split.out_of_range(x) or not ((self._mode_lo <= xm) & (xm <= self._mode_hi)).all():
-            cause = "box"
-        elif self.split._distance is not None and self.split.distance_sq(x) > self.split.distance_threshold:
-            cause = "distance"
+        mode_inside = bool(((self._mode_lo <= xm) & (xm <= self._mode_hi)).all())
+        cause = self.split.ood_cause(x) if mode_inside else "box"
         if cause is not None:
             self.fallbacks += 1
             self.split.fallbacks_by_cause[cause] += 1

@@ -172,7 +172,7 @@ class ScheduleSearch:
         power = np.asarray(v.motor.power(td[:, None] - te, wm)) + self.accessory_w
         cost = fuel + lam * (self._soc_next(soc, power) - soc)
         cost = np.where((power >= p_lo) & (power <= p_hi), cost, np.inf)
-        c_on = np.where(driving, cost.min(axis=1), np.where(moving, self.idle_fuel_g, 0.0))
+        c_on = np.where(driving, cost.min(axis=1), 0.0)  # idling while braking: outside_cost_g
         c_off = np.where(driving, c_off, 0.0)
 
         on_now = obs.engine_on_time_s > 0.0
@@ -185,7 +185,6 @@ class ScheduleSearch:
             ends_off = bool(moving[-1] and not eff[-1])
             schedule = Schedule(eff, starts, idle_steps, 0.0, ends_off)
             screen = float(np.where(eff, c_on, c_off).sum()) + self.outside_cost_g(schedule)
-            screen -= idle_steps * self.idle_fuel_g  # c_on holds the idling already
             if math.isfinite(screen):
                 out.append(replace(schedule, screen_cost_g=screen))
         out.sort(key=lambda s: s.screen_cost_g)
