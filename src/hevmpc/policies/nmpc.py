@@ -181,7 +181,6 @@ class NmpcPolicy(Policy):
                 lam,
                 self.settings.full.engine_torque_points,
                 self.settings.full.switches,
-                self.settings.full.end_off_start_share,
             )
             if self.problem.full
             else None

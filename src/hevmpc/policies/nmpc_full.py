@@ -20,7 +20,7 @@ give are dropped before either.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,8 +46,6 @@ class Schedule:
     """Braking steps with the engine on (declutched, idling)."""
     screen_cost_g: float
     """The screening's estimate of its cost (fuel + lambda dSOC + starts), g."""
-    ends_off: bool = False
-    """The engine is off at the horizon's end while the car still drives (a start to come)."""
 
 
 def effective_schedules(
@@ -125,10 +123,8 @@ class ScheduleSearch:
         equivalence_factor: EquivalenceFactor,
         engine_torque_points: int,
         switches: int = 1,
-        end_off_share: float = 0.0,
     ) -> None:
         self.switches = switches
-        self.end_off_share = end_off_share
         self.vehicle = vehicle
         self.plant = Plant(vehicle)
         op = vehicle.params.operation
@@ -182,11 +178,9 @@ class ScheduleSearch:
             on_now, hold, self.min_on_steps, moving, driving, off_ok, self.switches
         ):
             idle_steps = int(np.count_nonzero(eff & moving & ~driving))
-            ends_off = bool(moving[-1] and not eff[-1])
-            schedule = Schedule(eff, starts, idle_steps, 0.0, ends_off)
-            screen = float(np.where(eff, c_on, c_off).sum()) + self.outside_cost_g(schedule)
+            screen = float(np.where(eff, c_on, c_off).sum()) + self._outside_g(starts, idle_steps)
             if math.isfinite(screen):
-                out.append(replace(schedule, screen_cost_g=screen))
+                out.append(Schedule(eff, starts, idle_steps, screen))
         out.sort(key=lambda s: s.screen_cost_g)
         return out
 
@@ -207,6 +201,7 @@ class ScheduleSearch:
 
     def outside_cost_g(self, schedule: Schedule) -> float:
         """What a schedule costs beyond its NLP's objective: its starts and its idling."""
-        return (
-            schedule.starts + self.end_off_share * schedule.ends_off
-        ) * self.start_fuel_g + schedule.idle_braking_steps * self.idle_fuel_g
+        return self._outside_g(schedule.starts, schedule.idle_braking_steps)
+
+    def _outside_g(self, starts: int, idle_braking_steps: int) -> float:
+        return starts * self.start_fuel_g + idle_braking_steps * self.idle_fuel_g

@@ -114,9 +114,6 @@ class FullOperationSettings(_Frozen):
     exact enumeration)."""
     engine_torque_points: int = Field(ge=2)
     """Engine torques per step on which the screening prices the engine on."""
-    end_off_start_share: float = Field(ge=0)
-    """Share of a start's fuel a schedule pays when it ends with the engine off while the car
-    still drives (the start it leaves to the steps beyond the horizon)."""
     switches: int = Field(ge=1, le=2)
     """Engine-state switches a schedule may make over the horizon (1: one start or one stop;
     2: also a run of the other state in between)."""
