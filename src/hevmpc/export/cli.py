@@ -4,6 +4,12 @@ The folder written holds the code (``hevmpc_policy.h`` / ``hevmpc_policy.c``, or
 ``policy.onnx``) and ``export.json``: the policy it came from and the parity check on 1,000
 random inputs within input_ranges. An export that fails its own parity check is a fault (exit
 1) and writes nothing; when gcc or onnxruntime is absent the check is recorded as skipped.
+
+A full-operation policy folder (a ``mode/`` network beside the split, ``policies.neural_full``)
+exports both networks, each in its own files with the same API (``hevmpc_policy.*`` /
+``policy.onnx`` the split, ``hevmpc_mode.*`` / ``mode.onnx`` the mode), each checked the same
+way; export.json then holds ``operation: "full"``, the two checks under ``networks`` and their
+joint verdict as ``parity``. A paper policy's export is unchanged.
 """
 
 from __future__ import annotations
@@ -12,43 +18,105 @@ import importlib.util
 import json
 import tempfile
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+if TYPE_CHECKING:
+    from hevmpc.policies.network import Network
+
 FORMATS = ("onnx", "c")
+
+
+def _origin(network: Network, folder: Path) -> str:
+    """The folder's name and its training data's hash, for the files' first comment."""
+    data = network.info.get("training_data", {})
+    data_hash = data.get("hash") if isinstance(data, dict) else None
+    return f"{folder.resolve().name} (training data {data_hash})".replace("*/", "* /")
+
+
+def _export_network(
+    network: Network, fmt: str, directory: Path, origin: str, role: str
+) -> tuple[list[Path], dict[str, Any]]:
+    """Write one network's files (``role``: paper, split or mode) and check them; (files, check)."""
+    from hevmpc.export import c_code, onnx_model, parity
+
+    check: dict[str, Any]
+    if fmt == "c":
+        names = {"paper": c_code.PAPER, "split": c_code.split_names(network), "mode": c_code.FULL_MODE}[role]
+        files = c_code.write_c(network, directory, origin, names)
+        if parity.compiler() is None:
+            check = {"skipped": "gcc not found"}
+        else:
+            with tempfile.TemporaryDirectory(prefix="hevmpc-export-") as build:
+                check = parity.check_c(network, directory, Path(build), names=names)
+    else:
+        split = (
+            onnx_model.FULL_SPLIT
+            if c_code.split_names(network) is c_code.FULL_SPLIT
+            else onnx_model.FULL_SPLIT_U
+        )
+        onnx_names = {"paper": onnx_model.PAPER, "split": split, "mode": onnx_model.FULL_MODE}[role]
+        files = [onnx_model.write_onnx(network, directory, origin, onnx_names)]
+        if importlib.util.find_spec("onnxruntime") is None:
+            check = {"skipped": "onnxruntime not installed"}
+        else:
+            check = parity.check_onnx(network, files[0])
+    if check.get("passed") is False:
+        raise RuntimeError(f"exported {fmt} of the {role} network differs from the Python network: {check}")
+    return files, check
+
+
+def load_networks(policy_dir: Path) -> dict[str, Network]:
+    """The networks of a policy folder by role: ``paper``, or a full-operation folder's ``split``
+    and ``mode``; a missing or broken file is an InputError naming it."""
+    from hevmpc.policies.network import Network
+    from hevmpc.policies.neural_full import MODE_DIR, is_full_policy
+
+    network = Network.load(policy_dir)
+    if not is_full_policy(policy_dir):
+        return {"paper": network}
+    return {"split": network, "mode": Network.load(policy_dir / MODE_DIR)}
 
 
 def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]:
     """Write the export of ``policy_dir`` into the existing ``directory``; return export.json."""
     from hevmpc.errors import InputError
     from hevmpc.export import parity
-    from hevmpc.export.c_code import write_c
-    from hevmpc.export.onnx_model import write_onnx
-    from hevmpc.policies.network import Network
+    from hevmpc.policies.neural_full import MODE_DIR
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    network = Network.load(policy_dir)
-    data = network.info.get("training_data", {})
-    data_hash = data.get("hash") if isinstance(data, dict) else None
-    origin = f"{policy_dir.resolve().name} (training data {data_hash})".replace("*/", "* /")
-    check: dict[str, Any]
-    if fmt == "c":
-        files = write_c(network, directory, origin)
-        if parity.compiler() is None:
-            check = {"skipped": "gcc not found"}
-        else:
-            with tempfile.TemporaryDirectory(prefix="hevmpc-export-") as build:
-                check = parity.check_c(network, directory, Path(build))
+    networks = load_networks(policy_dir)
+    network = networks.get("paper") or networks["split"]
+    origin = _origin(network, policy_dir)
+    if "paper" in networks:
+        files, check = _export_network(network, fmt, directory, origin, "paper")
+        full: dict[str, Any] = {}
     else:
-        files = [write_onnx(network, directory, origin)]
-        if importlib.util.find_spec("onnxruntime") is None:
-            check = {"skipped": "onnxruntime not installed"}
-        else:
-            check = parity.check_onnx(network, files[0])
-    if check.get("passed") is False:
-        raise RuntimeError(f"exported {fmt} differs from the Python network: {check}")
+        mode = networks["mode"]
+        files, split_check = _export_network(network, fmt, directory, origin, "split")
+        mode_files, mode_check = _export_network(mode, fmt, directory, _origin(mode, policy_dir), "mode")
+        files += mode_files
+        check = parity.combined({"split": split_check, "mode": mode_check})
+        full = {
+            "operation": "full",
+            "networks": {
+                role: {
+                    "folder": str(folder),
+                    "files": [f.name for f in role_files],
+                    "weights_sha256": net.info.get("weights_sha256"),
+                    "features": list(net.features),
+                    "horizon": net.horizon,
+                    "hidden_layers": net.hidden_layers,
+                    "parity": role_check,
+                }
+                for role, net, folder, role_files, role_check in (
+                    ("split", network, policy_dir, files[: len(files) - len(mode_files)], split_check),
+                    ("mode", mode, policy_dir / MODE_DIR, mode_files, mode_check),
+                )
+            },
+        }
     report = {
         "format": fmt,
         "files": [f.name for f in files],
@@ -57,6 +125,7 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
         "features": list(network.features),
         "horizon": network.horizon,
         "parity": check,
+        **full,
     }
     (directory / "export.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
@@ -69,15 +138,15 @@ def export_command(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
 ) -> None:
-    """Export a trained policy's network as C99 (hevmpc_policy.h/.c) or ONNX (policy.onnx)."""
+    """Export a trained policy's network as C99 (hevmpc_policy.h/.c) or ONNX (policy.onnx); a
+    full-operation policy's mode network too (hevmpc_mode.h/.c, mode.onnx)."""
     from hevmpc.errors import InputError
     from hevmpc.outputs import atomic_output_dir, check_output_dir
-    from hevmpc.policies.network import Network
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     check_output_dir(out, force=force)
-    Network.load(policy)  # bad input fails before anything is written
+    load_networks(policy)  # bad input fails before anything is written
     with atomic_output_dir(out, force=force) as tmp:
         report = export_policy(policy, fmt, tmp)
     if not quiet:

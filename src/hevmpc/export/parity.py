@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hevmpc.policies.network import Network
+from hevmpc.policies.network_c import PAPER, SOURCE, CNetwork
 
 FloatArray = NDArray[np.float64]
 
@@ -34,13 +35,16 @@ def compiler() -> str | None:
     return shutil.which("gcc")
 
 
-def compile_c(source_dir: Path, build_dir: Path, name: str = "libhevmpc_policy.so") -> Path:
-    """Build the exported C into a shared library with gcc (C99, libm only)."""
+def compile_c(
+    source_dir: Path, build_dir: Path, name: str = "libhevmpc_policy.so", source: str = SOURCE
+) -> Path:
+    """Build the exported C (``source``, default ``hevmpc_policy.c``) into a shared library with
+    gcc (C99, libm only)."""
     gcc = compiler()
     if gcc is None:
         raise RuntimeError("gcc not found")
     library = build_dir / name
-    command = [gcc, *GCC_FLAGS, "-o", str(library), str(source_dir / "hevmpc_policy.c"), "-lm"]
+    command = [gcc, *GCC_FLAGS, "-o", str(library), str(source_dir / source), "-lm"]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"gcc failed ({' '.join(command)}):\n{done.stderr}")
@@ -48,11 +52,11 @@ def compile_c(source_dir: Path, build_dir: Path, name: str = "libhevmpc_policy.s
 
 
 class CPolicy:
-    """``hevmpc_policy_eval`` of a compiled library, called through ctypes."""
+    """``hevmpc_policy_eval`` (or ``function``) of a compiled library, called through ctypes."""
 
-    def __init__(self, library: Path, n_in: int, n_out: int) -> None:
+    def __init__(self, library: Path, n_in: int, n_out: int, function: str = PAPER.function) -> None:
         self._lib = ctypes.CDLL(str(library))
-        self.eval = self._lib.hevmpc_policy_eval
+        self.eval = getattr(self._lib, function)
         self.eval.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
         self.eval.restype = None
         self.n_in, self.n_out = n_in, n_out
@@ -98,13 +102,18 @@ def _report(reference: FloatArray, other: FloatArray, tolerance: float, how: str
 
 
 def check_c(
-    network: Network, source_dir: Path, build_dir: Path, n: int = PARITY_SAMPLES, seed: int = 0
+    network: Network,
+    source_dir: Path,
+    build_dir: Path,
+    n: int = PARITY_SAMPLES,
+    seed: int = 0,
+    names: CNetwork = PAPER,
 ) -> dict[str, Any]:
-    """Compile the exported C and compare it with ``Network.forward`` on ``n`` random inputs;
-    the report: largest absolute error, tolerance, passed."""
-    library = compile_c(source_dir, build_dir)
+    """Compile the exported C (of ``names``) and compare it with ``Network.forward`` on ``n``
+    random inputs; the report: largest absolute error, tolerance, passed."""
+    library = compile_c(source_dir, build_dir, f"lib{names.prefix}.so", names.source)
     x = random_inputs(network, n, np.random.default_rng(seed))
-    c_out = CPolicy(library, network.n_inputs, network.horizon)(x)
+    c_out = CPolicy(library, network.n_inputs, network.horizon, names.function)(x)
     return _report(network.forward(x), c_out, C_TOLERANCE, "gcc " + " ".join(GCC_FLAGS) + " -lm, ctypes")
 
 
@@ -115,3 +124,18 @@ def check_onnx(network: Network, path: Path, n: int = PARITY_SAMPLES, seed: int 
 
     x = random_inputs(network, n, np.random.default_rng(seed))
     return _report(network.forward(x), onnx_runner(path)(x), ONNX_TOLERANCE, f"onnxruntime {ort.__version__}")
+
+
+def combined(checks: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """One verdict over the checks of several networks (a full-operation policy's split and mode):
+    the largest error, every sample counted, passed if each passed; skipped if any was."""
+    skipped = [c["skipped"] for c in checks.values() if "skipped" in c]
+    if skipped:
+        return {"skipped": skipped[0]}
+    return {
+        "samples": sum(int(c["samples"]) for c in checks.values()),
+        "max_abs_error": max(float(c["max_abs_error"]) for c in checks.values()),
+        "tolerance": min(float(c["tolerance"]) for c in checks.values()),
+        "passed": all(bool(c["passed"]) for c in checks.values()),
+        "checked_with": next(iter(checks.values()))["checked_with"],
+    }
