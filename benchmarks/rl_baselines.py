@@ -20,6 +20,7 @@ import platform
 import statistics
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -78,6 +79,21 @@ def print_table(result: BaselineResult) -> None:
         print(" | ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)))
 
 
+def _hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
+    """The algorithm's settings the command line overrides (the others: its defaults)."""
+    params: dict[str, Any] = {}
+    if args.gamma is not None:
+        params["gamma"] = args.gamma
+    if args.net_arch is not None:
+        params["policy_kwargs"] = {"net_arch": [int(n) for n in args.net_arch.split(",")]}
+    if args.ent_coef is not None:
+        params["ent_coef"] = args.ent_coef if args.ent_coef.startswith("auto") else float(args.ent_coef)
+    for key in ("learning_starts", "train_freq", "gradient_steps"):
+        if getattr(args, key) is not None:
+            params[key] = getattr(args, key)
+    return params
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGORITHMS, default="sac")
@@ -93,7 +109,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--soc-restoring-g", type=float, default=0.0, help="training reward's SOC shaping, g per unit SOC^2"
     )
+    parser.add_argument(
+        "--violation-penalty-g", type=float, default=0.0, help="training penalty per plant override, g"
+    )
+    parser.add_argument(
+        "--reward-scale", type=float, default=1.0, help="factor on the training reward the learner sees"
+    )
     parser.add_argument("--gamma", type=float, default=None, help="discount (default: the algorithm's 0.99)")
+    parser.add_argument("--net-arch", default=None, help="hidden layers, e.g. 256,256 (default: 64,64)")
+    parser.add_argument("--ent-coef", default=None, help="SAC's entropy coefficient: auto, auto_0.1, 0.01")
+    parser.add_argument("--learning-starts", type=int, default=None, help="random steps before learning")
+    parser.add_argument("--train-freq", type=int, default=None, help="off-policy: steps between updates")
+    parser.add_argument("--gradient-steps", type=int, help="off-policy: gradient steps per update")
     parser.add_argument("--verbose", action="store_true", help="SB3's training log on stdout")
     args = parser.parse_args(argv)
 
@@ -106,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         train_cycles=args.train_cycles,
         soc_price_g=args.soc_price_g,
         soc_restoring_g=args.soc_restoring_g,
-        hyperparameters={} if args.gamma is None else {"gamma": args.gamma},
+        violation_penalty_g=args.violation_penalty_g,
+        reward_scale=args.reward_scale,
+        hyperparameters=_hyperparameters(args),
     )
     trained = train_baseline(settings, verbose=1 if args.verbose else 0)
     result = score_baseline(trained, args.eval_cycles)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from tests.conftest import urban_cycle
 
@@ -48,3 +49,24 @@ def test_sac_trains_and_scores_within_bounds():
     assert result.steps == STEPS and result.train_wall_s > 0.0
     rows = result.rows()
     assert rows[0]["cycle"] == "urban-rl" and rows[0]["algo"] == "sac"
+
+
+def test_training_reward_penalises_overrides_and_scales():
+    """``TrainingReward`` subtracts the penalty on exactly the steps the plant overrode, then
+    scales; the environment under it is untouched."""
+    from hevmpc.envs import HevEnergyEnv
+    from hevmpc.envs.baselines import TrainingReward
+
+    cycle = urban_cycle(150, name="urban-rl")
+    raw, wrapped = HevEnergyEnv(cycles=[cycle]), TrainingReward(HevEnergyEnv(cycles=[cycle]), 5.0, 10.0)
+    raw.reset(seed=1)
+    wrapped.reset(seed=1)
+    overrides, terminated = 0, False
+    while not terminated:
+        # u = 1: beyond the engine's full load on the peaks, the plant overrides (a violation)
+        _, r_raw, terminated, _, info = raw.step(np.array([1.0], np.float32))
+        _, r_wrapped, _, _, info_wrapped = wrapped.step(np.array([1.0], np.float32))
+        assert info_wrapped["soc"] == info["soc"]
+        overrides += bool(info["violation"])
+        assert r_wrapped == pytest.approx(10.0 * (r_raw - 5.0 * bool(info["violation"])), abs=1e-12)
+    assert overrides > 0

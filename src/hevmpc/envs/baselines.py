@@ -95,6 +95,12 @@ class BaselineSettings:
     soc_restoring_g: float = 0.0
     """Training only: the slope, g per unit SOC^2, of a potential-based shaping of the reward
     towards ``SOC_REF`` (``SocRestoringShaping``); 0: the environment's reward as it is."""
+    violation_penalty_g: float = 0.0
+    """Training only: grams subtracted from the reward of each step the plant overrides the request
+    (``info["violation"]``, ``TrainingReward``); 0: none."""
+    reward_scale: float = 1.0
+    """Training only: the factor the (shaped, penalised) reward is multiplied by before the learner
+    sees it (``TrainingReward``; a step's fuel is some 0.3 g, small beside SAC's entropy bonus)."""
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     """Overrides of the algorithm's defaults (``OFF_POLICY_DEFAULTS``, ``PPO_DEFAULTS``)."""
 
@@ -104,6 +110,10 @@ class BaselineSettings:
             raise InputError(f"algo {self.algo!r}: one of {', '.join(ALGORITHMS)}")
         if self.steps < 1:
             raise InputError(f"steps {self.steps}: at least 1")
+        if self.reward_scale <= 0.0:
+            raise InputError(f"reward_scale {self.reward_scale}: must be positive")
+        if self.violation_penalty_g < 0.0:
+            raise InputError(f"violation_penalty_g {self.violation_penalty_g}: must not be negative")
 
 
 class SocRestoringShaping(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
@@ -134,6 +144,22 @@ class SocRestoringShaping(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.nda
         shaped = float(reward) + self._phi(soc_next) - self._phi(self._soc)
         self._soc = soc_next
         return obs, shaped, terminated, truncated, info
+
+
+class TrainingReward(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
+    """The learner's reward: ``scale * (reward - penalty_g * violation)``, with ``violation`` the
+    step's ``info["violation"]`` (the plant overrode the request). Training only: the policy is
+    scored on the environment's own reward (``evaluate``)."""
+
+    def __init__(self, env: gym.Env[np.ndarray, np.ndarray], penalty_g: float = 0.0, scale: float = 1.0):
+        super().__init__(env)
+        self.penalty_g, self.scale = float(penalty_g), float(scale)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """The wrapped step, its reward penalised and scaled (class docstring)."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        penalised = float(reward) - self.penalty_g * float(bool(info["violation"]))
+        return obs, self.scale * penalised, terminated, truncated, info
 
 
 @dataclass
@@ -201,6 +227,8 @@ def train_baseline(
         )
         if settings.soc_restoring_g:
             env = SocRestoringShaping(env, settings.soc_restoring_g)
+        if settings.violation_penalty_g or settings.reward_scale != 1.0:
+            env = TrainingReward(env, settings.violation_penalty_g, settings.reward_scale)
         return Monitor(env)
 
     ppo = settings.algo == "ppo"
