@@ -331,12 +331,3 @@ def test_bad_input_is_an_input_error_and_writes_nothing(tmp_path, options, messa
     with pytest.raises(InputError, match=message):
         pil_command(**(args | options))
     assert not any(p.name.startswith((".pil", "pil")) for p in tmp_path.iterdir())
-
-
-def test_a_full_operation_vehicle_is_refused_not_run_as_the_paper_port(tmp_path) -> None:
-    from hevmpc.cycles.registry import resolve_cycle
-    from hevmpc.pil.run import run_pil
-    from hevmpc.vehicle.registry import resolve_vehicle
-
-    with pytest.raises(InputError, match="full operation is not ported"):
-        run_pil(resolve_cycle("udds"), ["rule"], target="host", vehicle=resolve_vehicle("full"))

@@ -91,15 +91,18 @@ def test_export_bad_inputs_write_nothing(policy_dir, tmp_path) -> None:
 # -- full operation: a mode network beside the split network (issue 16) --------------------------
 
 
-def full_policy_folder(folder, vehicle, seed: int = 7, hidden=(9, 6), mode_center: float = 0.8):
+def full_policy_folder(
+    folder, vehicle, seed: int = 7, hidden=(9, 6), mode_center: float = 0.8, torque_nm=(-150.0, 250.0)
+):
     """A full-operation policy folder: random split (engine torque) and mode networks over input
-    ranges like a trained policy's (the default full-operation features), for ``vehicle``."""
+    ranges like a trained policy's (the default full-operation features), for ``vehicle``;
+    ``torque_nm`` is the demand torques' training range."""
     from hevmpc.data.collect import default_features
     from hevmpc.policies.neural_full import MODE_DIR, SPLIT_TARGET
 
     names = default_features(HORIZON, full=True)
     span = {"soc": (0.4, 0.8), "speed_mps": (0.0, 30.0), "engine_on_time_s": (0.0, 60.0)}
-    prefix = {"accel": (-2.0, 2.0), "demand_torque": (-150.0, 250.0), "speed": (0.0, 30.0)}
+    prefix = {"accel": (-2.0, 2.0), "demand_torque": torque_nm, "speed": (0.0, 30.0)}
     ranges = np.array([span.get(n) or prefix[n.rsplit("_", 1)[0]] for n in names])
     rng = np.random.default_rng(seed)
     made_for = {"vehicle": {"name": vehicle.params.name, "content_sha256": vehicle.content_hash}}

@@ -8,7 +8,8 @@ simulator through ``PilPolicy``, one observation and one decision per step over 
 (``protocol``, ``process``). Per step the target reports its own wall time; on the emulated
 Cortex-A9 the executed instructions are counted exactly (``counting``). ``run_pil`` (``run``)
 does it all and returns a ``PilReport`` (``report``: ``pil.json`` and the traces); ``hevmpc pil``
-is ``cli.pil_command``. See docs/pil.md.
+is ``cli.pil_command``. On a full-operation vehicle the rule and the DNN-MPC are their
+full-operation ports, on the plant's rules of that operation (``c_full``). See docs/pil.md.
 """
 
 from hevmpc.pil.report import PilReport, StrategyResult

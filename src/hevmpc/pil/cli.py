@@ -44,25 +44,29 @@ def pil_command(
         float, typer.Option("--timeout", help="Seconds to wait for each reply of a controller.")
     ] = DEFAULT_TIMEOUT_S,
     vehicle: Annotated[
-        Path | None,
-        typer.Option("--vehicle", help="Vehicle parameter file (TOML); default vehicle if absent."),
+        str | None,
+        typer.Option(
+            "--vehicle",
+            help="Built-in vehicle name (hevmpc vehicle list) or vehicle file (TOML); full: the "
+            "full-operation ports (rule, dnn).",
+        ),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
 ) -> None:
-    """Processor-in-the-loop: rule, DNN-MPC and NMPC as C, timed and counted on the target."""
+    """Processor-in-the-loop: rule, DNN-MPC and NMPC as C, timed and counted on the target (on a
+    full-operation vehicle: the full rule and DNN-MPC)."""
     from hevmpc.cycles.registry import resolve_cycle
     from hevmpc.outputs import atomic_output_dir, check_output_dir
     from hevmpc.pil.run import parse_strategies, run_pil, truncate
     from hevmpc.pil.toolchain import toolchain
     from hevmpc.progress import progress_enabled
-    from hevmpc.vehicle.params import load_vehicle
-    from hevmpc.vehicle.vehicle import Vehicle
+    from hevmpc.vehicle.registry import resolve_vehicle
 
     check_output_dir(out, force=force)
     names = parse_strategies(strategies)
     toolchain(target)  # a missing toolchain fails before anything is written
-    veh = Vehicle(load_vehicle(vehicle)) if vehicle else Vehicle.default()
+    veh = resolve_vehicle(vehicle)
     drive = truncate(resolve_cycle(cycle, sample_time_s=veh.sample_time_s), steps)
     with atomic_output_dir(out, force=force) as tmp:
         report = run_pil(

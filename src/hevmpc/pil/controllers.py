@@ -5,6 +5,10 @@ files (harness, protocol header, the strategy's port and its generated constants
 of them are the controller's own translation units, the message layout, the horizon the
 closed loop runs with, the Python reference policy and the tolerance of the comparison. The NMPC
 is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``, its model included).
+
+On a full-operation vehicle the rule and the DNN-MPC are their full-operation ports (the
+``[rule.full]`` rule, ``FullNeuralPolicy`` on a full-operation policy folder); the full NMPC
+(schedule search and NLPs) has no port.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from hevmpc.pil import c_dnn, c_nmpc, c_rule
 from hevmpc.pil.c_harness import CONTROLLER_HEADER, CONTROLLER_HEADER_TEXT, MAIN_SOURCE, MAIN_TEXT
 from hevmpc.pil.protocol import Layout, header_text
 from hevmpc.policies.base import Policy
+from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.neural_full import MODE_DIR, FullNeuralPolicy, is_full_policy
 from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.sim.simulator import DEFAULT_HORIZON
 from hevmpc.vehicle.vehicle import Vehicle
@@ -63,10 +69,70 @@ def _assemble(
     return Controller(name, files, (MAIN_SOURCE,), sources, layout, python_policy, tolerance, info)
 
 
+def is_full(vehicle: Vehicle) -> bool:
+    """Whether ``vehicle`` runs in full-hybrid operation (the full-operation ports)."""
+    return vehicle.params.operation.mode == "full"
+
+
+def _full_controller(name: str, vehicle: Vehicle, policy_dir: Path | None) -> Controller:
+    """The full-operation ports: the rule and the DNN-MPC."""
+    if name == "rule":
+        rule = c_rule.python_rule(vehicle)
+        return _assemble(
+            name,
+            c_rule.rule_full_controller_files(rule),
+            Layout(DEFAULT_HORIZON, 0),
+            rule,
+            EXACT_TOLERANCE,
+            {
+                "python_policy": "hevmpc.policies.rule.RulePolicy, full operation (default_strategies.toml "
+                "[rule.full])",
+                "operation": "full",
+            },
+        )
+    if name == "dnn":
+        if policy_dir is None:
+            raise InputError("strategy dnn needs a trained policy folder (--policy DIR)")
+        if not is_full_policy(policy_dir):
+            raise InputError(
+                f"{policy_dir}: a paper-operation policy (no {MODE_DIR}/ network) on the full-operation "
+                f"vehicle {vehicle.params.name!r}; train one on a full-operation dataset"
+            )
+        neural = c_dnn.python_dnn(vehicle, policy_dir)
+        assert isinstance(neural, FullNeuralPolicy)
+        horizon = max(DEFAULT_HORIZON, neural.preview_steps)
+        return _assemble(
+            name,
+            c_dnn.dnn_full_files(neural, horizon),
+            Layout(horizon, c_dnn.DNN_FULL_STATE_DOUBLES),
+            neural,
+            EXACT_TOLERANCE,
+            {
+                "python_policy": "hevmpc.policies.neural_full.FullNeuralPolicy",
+                "operation": "full",
+                "policy_dir": str(policy_dir),
+                "features": list(neural.split.network.features),
+                "hidden_layers": neural.split.network.hidden_layers,
+                "mode_features": list(neural.mode.features),
+                "mode_hidden_layers": neural.mode.hidden_layers,
+                "network": "hevmpc export --format c (hevmpc_policy.c, hevmpc_mode.c)",
+            },
+        )
+    if name == "nmpc":
+        raise InputError(
+            f"vehicle {vehicle.params.name!r} runs in full operation: its NMPC (schedule search and "
+            "NLPs) has no C port yet; choose --strategies rule,dnn"
+        )
+    raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")
+
+
 def controller(
     name: str, vehicle: Vehicle, policy_dir: Path | None = None, nmpc_settings: NmpcSettings | None = None
 ) -> Controller:
-    """The C controller of strategy ``name`` (rule, dnn or nmpc) with its Python reference policy."""
+    """The C controller of strategy ``name`` (rule, dnn or nmpc) with its Python reference policy;
+    the full-operation ports on a full-operation vehicle."""
+    if is_full(vehicle):
+        return _full_controller(name, vehicle, policy_dir)
     if name == "rule":
         rule = c_rule.python_rule(vehicle)
         return _assemble(
@@ -81,6 +147,11 @@ def controller(
         if policy_dir is None:
             raise InputError("strategy dnn needs a trained policy folder (--policy DIR)")
         neural = c_dnn.python_dnn(vehicle, policy_dir)
+        if not isinstance(neural, NeuralPolicy):
+            raise InputError(
+                f"{policy_dir}: a full-operation policy ({MODE_DIR}/ network) needs a full-operation "
+                f"vehicle, not {vehicle.params.name!r}"
+            )
         horizon = max(DEFAULT_HORIZON, neural.features.preview_length)
         return _assemble(
             name,

@@ -7,7 +7,8 @@ policy), whose decisions are only recorded: so the target, the host build and th
 are compared on identical inputs, step by step, without the comparison changing the run.
 
 Everything a report needs is kept per step: the packed observation, the target's reply (u,
-timing, what decided) and its state before the step (for an exact replay), and the shadows' u.
+the engine state, timing, what decided) and its state before the step (for an exact replay), and
+the shadows' u and engine state.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from hevmpc.pil.process import ControllerProcess, Reply
-from hevmpc.pil.protocol import FloatArray
+from hevmpc.pil.protocol import ENGINE_STATES, FloatArray
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -31,8 +33,9 @@ class Shadow(Protocol):
         """Forget the previous drive."""
         ...
 
-    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
-        """(u, elapsed_us on its machine, NaN if not measured)."""
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float, int]:
+        """(u, elapsed_us on its machine, NaN if not measured, the engine state's code in
+        ``ENGINE_STATES``)."""
         ...
 
 
@@ -46,10 +49,10 @@ class ProcessShadow:
         """Reset the controller process."""
         self.process.reset()
 
-    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
-        """The process's u and its own time of the step in us."""
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float, int]:
+        """The process's u, its own time of the step in us and its engine state."""
         reply = self.process.step(packed)
-        return reply.u, reply.elapsed_us
+        return reply.u, reply.elapsed_us, reply.engine
 
 
 class PolicyShadow:
@@ -62,9 +65,10 @@ class PolicyShadow:
         """Reset the policy."""
         self.policy.reset()
 
-    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float]:
-        """The policy's u, and NaN for the time (not measured)."""
-        return self.policy.decide(obs).u, float("nan")
+    def decide(self, obs: Observation, packed: FloatArray) -> tuple[float, float, int]:
+        """The policy's u, NaN for the time (not measured), its engine state."""
+        decision = self.policy.decide(obs)
+        return decision.u, float("nan"), ENGINE_STATES.index(decision.engine_on)
 
 
 @dataclass
@@ -74,7 +78,7 @@ class StepRecord:
     observation: FloatArray
     state_before: FloatArray
     reply: Reply
-    shadows: dict[str, tuple[float, float]] = field(default_factory=dict)
+    shadows: dict[str, tuple[float, float, int]] = field(default_factory=dict)
 
 
 class PilPolicy(Policy):
@@ -112,7 +116,7 @@ class PilPolicy(Policy):
         self._state = reply.state
         for name, shadow in self.shadows.items():
             record.shadows[name] = shadow.decide(obs, packed)
-        return Decision(reply.u, reply.fallback)
+        return Decision(reply.u, reply.fallback, reply.engine_on)
 
     def describe(self) -> dict[str, object]:
         """The strategy's name, ``pil: True`` and the settings given at construction."""
@@ -123,6 +127,14 @@ class PilPolicy(Policy):
     def u(self) -> FloatArray:
         """The controller's u at each recorded step."""
         return np.array([r.reply.u for r in self.records])
+
+    def engine(self) -> NDArray[np.int_]:
+        """The controller's engine-state code at each recorded step (``ENGINE_STATES``)."""
+        return np.array([r.reply.engine for r in self.records], dtype=int)
+
+    def shadow_engine(self, name: str) -> NDArray[np.int_]:
+        """The engine-state code of shadow ``name`` at each step it answered."""
+        return np.array([r.shadows[name][2] for r in self.records if name in r.shadows], dtype=int)
 
     def elapsed_us(self) -> FloatArray:
         """The controller's own time of each recorded step, in us on its machine."""

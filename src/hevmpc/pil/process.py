@@ -28,6 +28,7 @@ from hevmpc.pil.protocol import (
     CMD_RESET,
     CMD_STEP,
     CMD_STEP_WITH_STATE,
+    ENGINE_STATES,
     HELLO_DOUBLES,
     REPLY_FIELDS,
     STATUS_OK,
@@ -64,6 +65,13 @@ class Reply:
     reason: int
     iterations: int
     state: FloatArray
+    engine: int = 0
+    """The requested engine state, an index of ``ENGINE_STATES`` (0: as the operation implies)."""
+
+    @property
+    def engine_on(self) -> bool | None:
+        """The requested engine state as ``Decision.engine_on``."""
+        return ENGINE_STATES[self.engine]
 
 
 def _describe_exit(returncode: int | None) -> str:
@@ -203,7 +211,16 @@ class ControllerProcess:
             reason=int(values[5]),
             iterations=int(values[6]),
             state=values[h:].copy(),
+            engine=self._engine_code(values[7], what),
         )
+
+    def _engine_code(self, value: float, what: str) -> int:
+        code = int(value)
+        if code != value or not 0 <= code < len(ENGINE_STATES):
+            raise ControllerFault(
+                "protocol", f"{self.label}: engine state {value:g} for {what}", self.output()
+            )
+        return code
 
     # -- protocol --------------------------------------------------------------------------------
 

@@ -27,7 +27,8 @@ from hevmpc.policies.base import Observation
 FloatArray = NDArray[np.float64]
 
 MAGIC = 20240509.0
-VERSION = 1.0
+VERSION = 2.0
+"""2: the engine-on time in the observation and the engine state in the reply (full operation)."""
 HELLO_DOUBLES = 8
 
 CMD_QUIT = 0
@@ -49,6 +50,7 @@ SCALARS: tuple[str, ...] = (
     "engine_max_torque_nm",
     "motor_max_torque_nm",
     "moving",
+    "engine_on_time_s",
 )
 """``Observation`` attributes, in message order (``moving`` as 0.0 or 1.0)."""
 
@@ -73,9 +75,16 @@ REPLY_FIELDS: tuple[str, ...] = (
     "source",
     "reason",
     "iterations",
-    "spare",
+    "engine",
 )
-"""``elapsed_us``: clock_gettime(CLOCK_MONOTONIC) around the controller call, on the target."""
+"""``elapsed_us``: clock_gettime(CLOCK_MONOTONIC) around the controller call, on the target;
+``engine``: the requested engine state, an index of ``ENGINE_STATES``."""
+
+ENGINE_STATES: tuple[bool | None, ...] = (None, True, False)
+"""The reply's ``engine`` code -> ``Decision.engine_on``: 0 as the operation implies (every paper
+controller), 1 on, 2 off (full operation)."""
+ENGINE_NAMES = ("plant", "on", "off")
+"""The same codes as C names (``PIL_ENGINE_PLANT``, ...)."""
 
 SOURCES: dict[str, tuple[str, ...]] = {
     "rule": ("rule", "idle"),
@@ -167,6 +176,7 @@ def header_text(layout: Layout, strategy: str) -> str:
     sources = "\n".join(
         f"#define PIL_SOURCE_{name.upper().replace('-', '_')} {i}" for i, name in enumerate(SOURCES[strategy])
     )
+    engine = "\n".join(f"#define PIL_ENGINE_{name.upper()} {i}" for i, name in enumerate(ENGINE_NAMES))
     reasons = "\n".join(
         f"#define PIL_REASON_{name.upper().replace('-', '_')} {i}" for i, name in enumerate(REASONS)
     )
@@ -197,6 +207,9 @@ def header_text(layout: Layout, strategy: str) -> str:
 {sources}
 
 {reasons}
+
+/* decision.engine: the requested engine state */
+{engine}
 
 /* One observation: the step's scalars, then each previewed field over the horizon. */
 typedef struct {{

@@ -4,7 +4,8 @@ their files, ``pil.json`` and one ``trace_STRATEGY.csv`` per strategy (docs/pil.
 Per strategy the summary gives the time per step on the target (emulated: QEMU's wall time on
 this machine, not a real Cortex-A9's), the executed instructions (exact) and an estimate in ms
 for a 1.5 GHz Cortex-A9 at an assumed IPC, and whether the decisions equal the host build's and
-the Python policy's on every step, to the strategy's tolerance.
+the Python policy's on every step: u to the strategy's tolerance and the requested engine state
+exactly (full operation; every paper controller leaves it to the plant).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from hevmpc.pil.counting import METHOD, Counts
 from hevmpc.pil.policy import PilPolicy
-from hevmpc.pil.protocol import REASONS, SOURCES, FloatArray
+from hevmpc.pil.protocol import ENGINE_NAMES, REASONS, SOURCES, FloatArray
 
 PIL_JSON = "pil.json"
 CLOCK_HZ = 1.5e9
@@ -106,15 +107,30 @@ class StrategyResult:
         """Largest difference of the target's u from the Python policy's; None unless both cover all steps."""
         return _max_difference(self.u(), self.python_u())
 
+    def engine_mismatches(self, shadow: str) -> int | None:
+        """Steps whose requested engine state differs from shadow ``shadow``'s (``host`` or
+        ``python``); None unless both cover every step."""
+        if not self.policy:
+            return None
+        mine = self.policy.engine()
+        other = mine if shadow == "host" and not self.has_host_shadow else self.policy.shadow_engine(shadow)
+        if other.size != mine.size or mine.size == 0:
+            return None
+        return int(np.count_nonzero(mine != other))
+
     def matches_host(self) -> bool:
-        """Whether the run ended ``ok`` and its u equals the host build's at every step (``tolerance``)."""
+        """Whether the run ended ``ok`` and its decisions equal the host build's at every step (u
+        to ``tolerance``, the engine state exactly)."""
         d = self.host_difference()
-        return self.status == "ok" and d is not None and d <= self.tolerance
+        ok = self.status == "ok" and d is not None and d <= self.tolerance
+        return ok and self.engine_mismatches("host") == 0
 
     def matches_python(self) -> bool:
-        """Whether the run ended ``ok`` and its u equals the Python policy's at every step (``tolerance``)."""
+        """Whether the run ended ``ok`` and its decisions equal the Python policy's at every step
+        (u to ``tolerance``, the engine state exactly)."""
         d = self.python_difference()
-        return self.status == "ok" and d is not None and d <= self.tolerance
+        ok = self.status == "ok" and d is not None and d <= self.tolerance
+        return ok and self.engine_mismatches("python") == 0
 
     def summary(self) -> dict[str, Any]:
         """The strategy's entry in ``pil.json``: status, timing, instructions, agreement, what decided."""
@@ -149,12 +165,16 @@ class StrategyResult:
         out["max_abs_difference_host"] = self.host_difference()
         out["matches_python"] = self.matches_python()
         out["max_abs_difference_python"] = self.python_difference()
+        out["engine_state_mismatches_host"] = self.engine_mismatches("host")
+        out["engine_state_mismatches_python"] = self.engine_mismatches("python")
         out["tolerance"] = self.tolerance
         if records:
             names = SOURCES[self.name]
             sources = Counter(names[r.reply.source] for r in records)
             out["fallbacks"] = int(sum(r.reply.fallback for r in records))
             out["decided_by"] = dict(sorted(sources.items()))
+            engine = Counter(ENGINE_NAMES[r.reply.engine] for r in records)
+            out["engine_requests"] = dict(sorted(engine.items()))
             if self.name == "nmpc":
                 reasons = Counter(REASONS[r.reply.reason] for r in records if r.reply.fallback)
                 out["fallback_reasons"] = dict(sorted(reasons.items()))
@@ -177,6 +197,8 @@ class StrategyResult:
             }
         host = self.policy.shadow_u("host") if self.has_host_shadow else None
         python = self.python_u()
+        host_engine = self.policy.shadow_engine("host") if self.has_host_shadow else None
+        python_engine = self.policy.shadow_engine("python")
         rows = []
         for k, r in enumerate(self.policy.records):
             total, own = counted.get(k, (math.nan, math.nan))
@@ -188,6 +210,11 @@ class StrategyResult:
                     "u_python": python[k] if k < python.size else math.nan,
                     "us_target": r.reply.elapsed_us,
                     "us_host": r.shadows["host"][1] if "host" in r.shadows else r.reply.elapsed_us,
+                    "engine_target": ENGINE_NAMES[r.reply.engine],
+                    "engine_host": ENGINE_NAMES[
+                        host_engine[k] if host_engine is not None and k < host_engine.size else r.reply.engine
+                    ],
+                    "engine_python": ENGINE_NAMES[python_engine[k]] if k < python_engine.size else "",
                     "fallback": int(r.reply.fallback),
                     "source": SOURCES[self.name][r.reply.source],
                     "reason": REASONS[r.reply.reason] if self.name == "nmpc" else "",

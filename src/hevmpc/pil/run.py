@@ -114,12 +114,6 @@ def run_pil(
     chain = toolchain(target)
     host = chain if target == "host" else toolchain("host")
     vehicle = vehicle or Vehicle.default()
-    if vehicle.params.operation.mode != "paper":
-        # the C ports (rule, network and safety layer, the NMPC's SQP) are the paper operation's
-        raise InputError(
-            f"vehicle {vehicle.params.name!r} runs in {vehicle.params.operation.mode!r} operation: "
-            "the PIL's C controllers are the paper operation's (full operation is not ported yet)"
-        )
     # bad input fails here
     controllers = [controller(name, vehicle, policy_dir, nmpc_settings) for name in names]
     report = PilReport(

@@ -132,6 +132,28 @@ class FullNeuralPolicy(Policy):
         return i, float(network.input_ranges[i, 0]), float(network.input_ranges[i, 1])
 
     @property
+    def mode_input_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(lower, upper) per mode-network feature: its training ranges widened by the split's
+        ``ood_margin``; a feature outside them makes the rule decide."""
+        return tuple(self._mode_lo.tolist()), tuple(self._mode_hi.tolist())
+
+    @property
+    def engine_time_clamps(self) -> dict[str, tuple[int, float, float]]:
+        """Per network (``split``, ``mode``): (index, low, high) of its engine-on time input,
+        clamped into that range before the network or its guard sees it (index -1: no such input)."""
+        return {"split": self._split_time, "mode": self._mode_time}
+
+    @property
+    def split_on_engine_torque(self) -> bool:
+        """Whether the split network gives the engine torque (u = output / Td), else u itself."""
+        return self._torque_target
+
+    @property
+    def break_even_idle_s(self) -> float:
+        """How long a running engine idles on through braking before it stops (a start's fuel)."""
+        return self._break_even_s
+
+    @property
     def preview_steps(self) -> int:
         """The previewed steps either network reads."""
         return max(self.split.preview_steps, self._mode_features.preview_length, 1)

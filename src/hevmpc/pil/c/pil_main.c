@@ -123,6 +123,7 @@ int main(void)
             reply[PIL_REPLY_SOURCE] = decision.source;
             reply[PIL_REPLY_REASON] = decision.reason;
             reply[PIL_REPLY_ITERATIONS] = decision.iterations;
+            reply[PIL_REPLY_ENGINE] = decision.engine;
             ++steps;
         } else {
             reply[PIL_REPLY_STATUS] = PIL_STATUS_UNKNOWN_COMMAND;

@@ -4,24 +4,6 @@
 #include "pil_rule.h"
 #include "pil_rule_data.h"
 
-/* hevmpc.vehicle.plant.interp1: linear, held at the ends, the interval by bisect_right. */
-static double interp1(double x, const double *xs, const double *ys, int n)
-{
-    int lo = 0, hi = n, i;
-    double x0;
-    if (x <= xs[0]) return ys[0];
-    if (x >= xs[n - 1]) return ys[n - 1];
-    while (lo < hi) {
-        int mid = (lo + hi) / 2;
-        if (x < xs[mid]) hi = mid;
-        else lo = mid + 1;
-    }
-    i = lo - 1;
-    if (i > n - 2) i = n - 2; /* NaN only */
-    x0 = xs[i];
-    return ys[i] + (x - x0) / (xs[i + 1] - x0) * (ys[i + 1] - ys[i]);
-}
-
 static double split(const pil_obs *obs)
 {
     double td = obs->demand_torque_nm;
@@ -31,8 +13,8 @@ static double split(const pil_obs *obs)
     double target;
     if (obs->speed_mps < PIL_RULE_EV_SPEED_MAX_MPS && td < ev_torque) return 0.0;
     if (soc <= PIL_RULE_ASSIST_SOC_MIN) return 1.0;
-    target = interp1(obs->engine_speed_radps, pil_rule_speed_grid_radps, pil_rule_best_torque_nm,
-                     PIL_RULE_GRID_POINTS);
+    target = pil_interp1(obs->engine_speed_radps, pil_rule_speed_grid_radps, pil_rule_best_torque_nm,
+                         PIL_RULE_GRID_POINTS);
     target *= 1.0 + PIL_RULE_SOC_GAIN * (PIL_RULE_SOC_REFERENCE - soc);
     return td <= target ? 1.0 : target / td;
 }

@@ -1,0 +1,206 @@
+"""PIL in full-hybrid operation (issue 16): the full rule and the full DNN-MPC (mode and split
+networks, safety layer, mode logic) as C on the emulated Cortex-A9, in the loop on a full vehicle,
+equal to the host build and the Python policies in u and in the engine state; the ports equal
+the Python policies on observations across the SOC range and the engine-on times; what has no
+port, or does not fit the vehicle, is refused in one line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from tests.unit.test_export_parity import full_policy_folder
+
+from hevmpc.cycles.standard import standard_cycle
+from hevmpc.errors import InputError
+from hevmpc.pil import run_pil, toolchain
+from hevmpc.pil.cli import pil_command
+from hevmpc.pil.controllers import controller
+from hevmpc.pil.process import ControllerProcess
+from hevmpc.pil.run import truncate
+from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.features import paper_features
+from hevmpc.policies.network import random_network
+from hevmpc.policies.neural_full import FullNeuralPolicy
+from hevmpc.sim.simulator import preview_windows
+from hevmpc.vehicle.plant import Plant
+from hevmpc.vehicle.registry import resolve_vehicle
+
+pytestmark = pytest.mark.slow  # subprocesses and QEMU: outside make test-fast
+
+STEPS = 150
+needs_arm = pytest.mark.skipif(
+    shutil.which("arm-linux-gnueabihf-gcc") is None or shutil.which("qemu-arm") is None,
+    reason="needs gcc-arm-linux-gnueabihf and qemu-user (make pil-deps)",
+)
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+
+@pytest.fixture(scope="module")
+def full():
+    return resolve_vehicle("full")
+
+
+@pytest.fixture(scope="module")
+def full_dir(tmp_path_factory, full):
+    # a demand-torque range narrower than UDDS's: some steps fall back to the full rule
+    return full_policy_folder(tmp_path_factory.mktemp("full") / "p", full, seed=3, torque_nm=(-150.0, 90.0))
+
+
+@pytest.fixture(scope="module")
+def report(full_dir, full, tmp_path_factory):
+    if shutil.which("arm-linux-gnueabihf-gcc") is None or shutil.which("qemu-arm") is None:
+        pytest.skip("needs gcc-arm-linux-gnueabihf and qemu-user (make pil-deps)")
+    out = tmp_path_factory.mktemp("pil")
+    cycle = truncate(standard_cycle("udds"), STEPS)
+    result = run_pil(
+        cycle,
+        ["rule", "dnn"],
+        target="cortex-a9",
+        policy_dir=full_dir,
+        vehicle=full,
+        count_steps=4,
+        output_dir=out,
+    )
+    result.save(out)
+    return result, out
+
+
+@needs_arm
+def test_full_controllers_run_on_the_target_and_match_host_and_python(report) -> None:
+    result, out = report
+    assert list(result.strategies) == ["rule", "dnn"]
+    for name, s in result.strategies.items():
+        assert s.status == "ok", (name, s.message, s.output)
+        assert s.steps == STEPS
+        assert s.host_difference() <= 1e-9 and s.python_difference() <= 1e-9, name
+        assert s.engine_mismatches("host") == 0 and s.engine_mismatches("python") == 0, name
+        engine = set(s.policy.engine().tolist())
+        assert {1, 2} <= engine, name  # the engine asked on and off
+    assert result.matches_host and result.matches_python
+    dnn = result.strategies["dnn"]
+    python = dnn.policy.shadows["python"].policy
+    assert isinstance(python, FullNeuralPolicy)
+    # every path of the port: the networks, the rule's fallback, standstill and braking
+    assert {r.reply.source for r in dnn.policy.records} == {0, 1, 2}
+    assert python.fallbacks > 0 and python.mode_overrides > 0
+    # the break-even idle: a state the harness carries and the replay restores
+    assert any(r.state_before[0] > 0 for r in dnn.policy.records)
+
+    data = json.loads((out / "pil.json").read_text())
+    for name in ("rule", "dnn"):
+        s = data["strategies"][name]
+        assert s["matches_host"] and s["matches_python"]
+        assert s["engine_state_mismatches_host"] == 0 and s["engine_state_mismatches_python"] == 0
+        assert 0 < s["instructions_min"] <= s["instructions_mean"] <= s["instructions_max"]
+        assert s["instructions_steps"] == 4 and s["instructions_replay_identical"]
+        assert s["controller"]["operation"] == "full"
+        header = (out / f"trace_{name}.csv").read_text().splitlines()[0]
+        assert "engine_target,engine_host,engine_python" in header
+    assert (out / "src" / "dnn" / "hevmpc_mode.c").is_file()
+    assert (out / "src" / "dnn" / "pil_strategy_dnn_full.c").is_file()
+    assert data["strategies"]["dnn"]["instructions_library_mean"] > 0  # libm's tanh
+
+
+def full_observations(vehicle, cycle_name: str, soc: float, on_time_s: float, horizon: int, every: int):
+    """Observations of a cycle at a given SOC and engine-on time, built as the simulator builds them."""
+    demand = vehicle.demand(standard_cycle(cycle_name))
+    drive = Plant(vehicle).prepare(demand)
+    windows = preview_windows(demand, horizon)
+    for k in range(0, demand.n_steps, every):
+        yield Observation(
+            k,
+            soc,
+            float(demand.speed_mps[k]),
+            float(demand.accel_mps2[k]),
+            drive.td[k],
+            drive.wm[k],
+            drive.we[k],
+            float(demand.engine_max_torque_nm[k]),
+            float(demand.motor_max_torque_nm[k]),
+            drive.moving[k],
+            Preview(windows, k),
+            engine_on_time_s=on_time_s if drive.moving[k] else 0.0,
+        )
+
+
+@needs_gcc
+@pytest.mark.parametrize("name", ["rule", "dnn"])
+def test_full_ports_equal_the_python_policies(name, full, full_dir, tmp_path) -> None:
+    """On WLTC 3 from the lower to the upper SOC bound, the engine off, just started, within and
+    past the minimum on-time: the same u (1e-9), engine state and fallback, step after step."""
+    ctrl = controller(name, full, full_dir)
+    built = toolchain.build(
+        toolchain.toolchain("host"), ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources
+    )
+    python = ctrl.python_policy
+    battery = full.params.battery
+    worst, decided, engine = 0.0, 0, set()
+    with ControllerProcess(
+        [str(built.binary)], ctrl.layout, stderr_path=tmp_path / "stderr", cwd=tmp_path, timeout_s=20
+    ) as process:
+        process.reset()
+        python.reset()
+        for soc in (
+            battery.soc_lower,
+            battery.soc_lower + 2e-4,
+            0.5,
+            0.6,
+            battery.soc_upper - 2e-4,
+            battery.soc_upper,
+        ):
+            for on_time in (0.0, 1.0, 4.0, 60.0):
+                for obs in full_observations(full, "wltc3", soc, on_time, ctrl.horizon, every=7):
+                    reply = process.step(ctrl.layout.pack_observation(obs))
+                    decision = python.decide(obs)
+                    worst = max(worst, abs(reply.u - decision.u))
+                    assert reply.engine_on == decision.engine_on, (soc, on_time, obs.step)
+                    assert reply.fallback == decision.fallback, (soc, on_time, obs.step)
+                    decided += obs.moving and obs.demand_torque_nm > 0
+                    engine.add(decision.engine_on)
+    assert decided > 1000
+    # the DNN leaves the engine to the plant once a braking engine has idled its break-even time
+    assert engine == ({None, True, False} if name == "dnn" else {True, False})
+    assert worst <= ctrl.tolerance, worst
+    if name == "dnn":  # the safety layer moved splits and forced modes, the guard fell back
+        assert isinstance(python, FullNeuralPolicy)
+        assert python.split.projections > 0 and python.mode_overrides > 0 and python.fallbacks > 0
+
+
+@pytest.fixture(scope="module")
+def paper_dir(tmp_path_factory):
+    ranges = np.array([(0.5, 0.7)] + [(-1.0, 1.2)] * 10)
+    network = random_network(paper_features(10), 10, (6,), ranges, np.random.default_rng(3))
+    path = tmp_path_factory.mktemp("paper") / "p"
+    path.mkdir()
+    network.save(path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "strategies", "policy", "message"),
+    [
+        ("full", "rule,nmpc", None, "has no C port yet"),
+        ("full", "dnn", "paper", "a paper-operation policy"),
+        ("paper", "dnn", "full", "needs a full-operation vehicle"),
+        ("no-such-vehicle", "rule", None, "unknown vehicle"),
+    ],
+)
+def test_what_does_not_fit_is_refused_in_one_line(
+    tmp_path, paper_dir, full_dir, vehicle, strategies, policy, message
+) -> None:
+    folder = {"paper": paper_dir, "full": full_dir, None: None}[policy]
+    with pytest.raises(InputError, match=message) as error:
+        pil_command(
+            out=tmp_path / "pil",
+            policy=folder,
+            vehicle=vehicle,
+            strategies=strategies,
+            target="host",
+            steps=5,
+            quiet=True,
+        )
+    assert "\n" not in str(error.value)
+    assert not any(p.name.startswith((".pil", "pil")) for p in tmp_path.iterdir())
