@@ -204,3 +204,21 @@ def test_what_does_not_fit_is_refused_in_one_line(
         )
     assert "\n" not in str(error.value)
     assert not any(p.name.startswith((".pil", "pil")) for p in tmp_path.iterdir())
+
+
+@needs_gcc
+def test_the_full_nmpc_is_skipped_and_listed_and_the_default_is_what_has_a_port(
+    tmp_path, full, full_dir
+) -> None:
+    """The study asks for every strategy: the NMPC has no full-operation port, so it is listed
+    (not_ported, with why) and the rest runs; the command's default is the ported ones."""
+    cycle = truncate(standard_cycle("udds"), 20)
+    result = run_pil(cycle, ["rule", "nmpc"], target="host", vehicle=full, count_steps=0)
+    data = result.to_json()
+    assert list(data["strategies"]) == ["rule"] and data["operation"] == "full"
+    assert "no C port" in data["not_ported"]["nmpc"] and data["matches_host"] and data["matches_python"]
+    out = tmp_path / "pil"
+    pil_command(out=out, policy=full_dir, vehicle="full", target="host", steps=20, count_steps=0, quiet=True)
+    saved = json.loads((out / "pil.json").read_text())
+    assert list(saved["strategies"]) == ["rule", "dnn"] and saved["not_ported"] == {}
+    assert saved["matches_host"] and saved["matches_python"]

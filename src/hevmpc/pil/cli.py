@@ -28,8 +28,13 @@ def pil_command(
     ),
     cycle: Annotated[str, typer.Option("--cycle", help="Built-in cycle name or cycle CSV file.")] = "udds",
     strategies: Annotated[
-        str, typer.Option("--strategies", help="Comma-separated subset of rule,dnn,nmpc.")
-    ] = "rule,dnn,nmpc",
+        str | None,
+        typer.Option(
+            "--strategies",
+            help="Comma-separated subset of rule,dnn,nmpc (default: every one with a port for the "
+            "vehicle's operation; full: rule,dnn).",
+        ),
+    ] = None,
     steps: Annotated[
         int | None, typer.Option("--steps", help="Run only the first K steps of the cycle.")
     ] = None,
@@ -58,15 +63,22 @@ def pil_command(
     full-operation vehicle: the full rule and DNN-MPC)."""
     from hevmpc.cycles.registry import resolve_cycle
     from hevmpc.outputs import atomic_output_dir, check_output_dir
+    from hevmpc.pil.controllers import STRATEGIES, controller, not_ported
     from hevmpc.pil.run import parse_strategies, run_pil, truncate
     from hevmpc.pil.toolchain import toolchain
     from hevmpc.progress import progress_enabled
     from hevmpc.vehicle.registry import resolve_vehicle
 
     check_output_dir(out, force=force)
-    names = parse_strategies(strategies)
-    toolchain(target)  # a missing toolchain fails before anything is written
     veh = resolve_vehicle(vehicle)
+    if strategies is None:
+        names = [s for s in STRATEGIES if not_ported(s, veh) is None]
+    else:
+        names = parse_strategies(strategies)
+        for name in names:
+            if not_ported(name, veh) is not None:
+                controller(name, veh, policy)  # asked for by name: its one-line error
+    toolchain(target)  # a missing toolchain fails before anything is written
     drive = truncate(resolve_cycle(cycle, sample_time_s=veh.sample_time_s), steps)
     with atomic_output_dir(out, force=force) as tmp:
         report = run_pil(

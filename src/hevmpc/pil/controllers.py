@@ -69,6 +69,17 @@ def _assemble(
     return Controller(name, files, (MAIN_SOURCE,), sources, layout, python_policy, tolerance, info)
 
 
+NOT_PORTED_FULL = {
+    "nmpc": "the full-operation NMPC (schedule search and one NLP a screened schedule) has no C port yet"
+}
+"""Strategies without a full-operation port, and why."""
+
+
+def not_ported(name: str, vehicle: Vehicle) -> str | None:
+    """Why strategy ``name`` has no C port for ``vehicle``'s operation, or None if it has one."""
+    return NOT_PORTED_FULL.get(name) if is_full(vehicle) else None
+
+
 def is_full(vehicle: Vehicle) -> bool:
     """Whether ``vehicle`` runs in full-hybrid operation (the full-operation ports)."""
     return vehicle.params.operation.mode == "full"
@@ -120,8 +131,7 @@ def _full_controller(name: str, vehicle: Vehicle, policy_dir: Path | None) -> Co
         )
     if name == "nmpc":
         raise InputError(
-            f"vehicle {vehicle.params.name!r} runs in full operation: its NMPC (schedule search and "
-            "NLPs) has no C port yet; choose --strategies rule,dnn"
+            f"vehicle {vehicle.params.name!r}: {NOT_PORTED_FULL['nmpc']}; choose --strategies rule,dnn"
         )
     raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")
 

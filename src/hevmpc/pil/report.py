@@ -236,6 +236,10 @@ class PilReport:
     toolchains: dict[str, Any]
     strategies: dict[str, StrategyResult] = field(default_factory=dict)
     count_steps: int = 0
+    not_ported: dict[str, str] = field(default_factory=dict)
+    """Strategies asked for but without a port for the vehicle's operation, and why."""
+    operation: str = "paper"
+    """The vehicle's operation (``paper`` or ``full``): which ports ran."""
 
     @property
     def matches_host(self) -> bool:
@@ -254,9 +258,11 @@ class PilReport:
             "target": self.target,
             "cycle": self.cycle,
             "steps": self.steps,
+            "operation": self.operation,
             "matches_host": self.matches_host,
             "matches_python": self.matches_python,
             "strategies": {name: s.summary() for name, s in self.strategies.items()},
+            "not_ported": dict(self.not_ported),
             "emulated": emulated,
             "timing": TIMING_NOTE[self.target],
             "instructions": METHOD if emulated else "not counted on the host",

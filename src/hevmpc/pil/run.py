@@ -10,7 +10,8 @@ Per strategy:
 4. Summarise (``report``): time, instructions and agreement per strategy, ``pil.json``.
 
 A controller that crashes or stalls on the target (or the host) is reported as such, with its
-output, and the run goes on with the next strategy.
+output, and the run goes on with the next strategy. A strategy without a port for the vehicle's
+operation (the NMPC in full operation) is skipped and listed, with why, in ``not_ported``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.pil.c_harness import FAULT_VARIABLE
-from hevmpc.pil.controllers import STRATEGIES, Controller, controller
+from hevmpc.pil.controllers import STRATEGIES, Controller, controller, not_ported
 from hevmpc.pil.counting import build_counter, count_instructions, select_steps
 from hevmpc.pil.policy import PilPolicy, PolicyShadow, ProcessShadow, Shadow
 from hevmpc.pil.process import ControllerFault, ControllerProcess
@@ -114,14 +115,19 @@ def run_pil(
     chain = toolchain(target)
     host = chain if target == "host" else toolchain("host")
     vehicle = vehicle or Vehicle.default()
+    skipped = {name: why for name in names if (why := not_ported(name, vehicle)) is not None}
     # bad input fails here
-    controllers = [controller(name, vehicle, policy_dir, nmpc_settings) for name in names]
+    controllers = [
+        controller(name, vehicle, policy_dir, nmpc_settings) for name in names if name not in skipped
+    ]
     report = PilReport(
         target=target,
         cycle=cycle.name,
         steps=cycle.n_steps,
         toolchains={"target": chain.describe(), "host": host.describe()},
         count_steps=count_steps,
+        not_ported=skipped,
+        operation=vehicle.params.operation.mode,
     )
     with tempfile.TemporaryDirectory(prefix="hevmpc-pil-") as tmp_name:
         work = Path(tmp_name)
