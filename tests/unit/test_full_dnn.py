@@ -105,3 +105,20 @@ def test_collect_and_train_in_full_operation(tmp_path, full):
 
 def test_engine_columns_are_named_by_step():
     assert engine_names(3) == ["engine_on_0", "engine_on_1", "engine_on_2"]
+
+
+def test_the_split_networks_guard_takes_over_only_where_the_engine_runs(tmp_path, full, urban):
+    """The split network (trained on engine-on samples) guards its own output: with its box
+    missing every input and a mode network that asks for the engine off, the steps driven on the
+    motor alone are the network's, and only engine-on steps go to the rule."""
+    folder = random_full_policy(tmp_path, full, 5, mode_bias=-0.6)
+    split = json.loads((folder / "policy.json").read_text())
+    split["input_ranges"] = [[2.0, 3.0]] * len(split["input_ranges"])  # no input is inside
+    (folder / "policy.json").write_text(json.dumps(split))
+    policy = make_policy("dnn", full, policy_dir=folder)
+    t = simulate(urban, policy, soc0=0.6)
+    traction = (t["demand_torque_nm"] > 0) & (t["speed_mps"] > 0)
+    off = traction & ~t["engine_on"]
+    assert off.sum() > 20 and not t["fallback"][off].any()
+    assert t["fallback"][traction & t["engine_on"]].any()
+    assert policy.describe()["out_of_range_fallbacks"] == int(t["fallback"][traction].sum())

@@ -4,6 +4,7 @@ on-time, never below the DP at the run's own final SOC, and the value of the hor
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -17,6 +18,7 @@ from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.policies.nmpc_full import admissible_starts, effective_schedules
+from hevmpc.policies.nmpc_problem import StageData
 from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
@@ -148,3 +150,80 @@ def test_no_state_across_reset(full, full_lambda, urban):
     again = simulate(urban, used)
     for column in ("u_request", "engine_on", "soc"):
         assert np.allclose(fresh[column], again[column], rtol=0.0, atol=1e-9)
+
+
+class _Recorder(Policy):
+    """The rule's decisions; keeps the observations of the traction steps."""
+
+    preview_steps = 10
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        super().__init__(vehicle)
+        self.traction: list[Observation] = []
+
+    def decide(self, obs: Observation) -> Decision:
+        if obs.moving and obs.demand_torque_nm > 0:
+            self.traction.append(obs)
+        return Decision(1.0, engine_on=True)
+
+
+def test_the_nlps_lambda_offset_is_lambda_shifted_by_it(full, full_lambda, urban):
+    """A solve with lambda_offset_g = c is the solve of the NLP whose lambda is lambda + c: the
+    same plan and objective (the offset is one more NLP parameter, also in the compiled SQP)."""
+    c = -60.0
+    shifted = dataclasses.replace(full_lambda, lambda0=full_lambda.lambda0 + c)
+    base, moved = (
+        NmpcPolicy(full, equivalence_factor=full_lambda),
+        NmpcPolicy(full, equivalence_factor=shifted),
+    )
+    assert base.solver.solver_name == "sqp-c"  # the compiled path takes the parameter too
+    recorder = _Recorder(full)
+    simulate(urban, recorder, soc0=0.6)
+    checked, moved_plan = 0, 0.0
+    for obs in recorder.traction[::6]:
+        on = np.ones(base.horizon, dtype=bool)
+        n, gap = base.horizon, base.settings.min_split_interval
+        a = base.solver.solve(obs.soc, StageData.for_schedule(obs.preview, n, gap, on, c))
+        b = moved.solver.solve(obs.soc, StageData.for_schedule(obs.preview, n, gap, on, 0.0))
+        zero = base.solver.solve(obs.soc, StageData.for_schedule(obs.preview, n, gap, on, 0.0))
+        if not (a.accepted and b.accepted and zero.accepted) or a.rescued_from or b.rescued_from:
+            continue  # a rescue is another solver, with its own tolerance
+        checked += 1
+        # equal to the SQP's tolerance (a cold start: it stops at tol_pr / tol_du)
+        assert np.allclose(a.u, b.u, rtol=0.0, atol=1e-4)
+        assert a.objective_g == pytest.approx(b.objective_g, rel=1e-6, abs=1e-6)
+        moved_plan = max(moved_plan, float(np.max(np.abs(a.u - zero.u))))
+        # and the offset does change the problem: c times the planned SOC change
+        soc_change = float(zero.primal[-1] - obs.soc)
+        assert a.objective_g <= zero.objective_g + c * soc_change + 1e-6
+    assert checked >= 5 and moved_plan > 0.05, (checked, moved_plan)
+
+
+def test_the_integral_feedback_on_lambda_is_bounded_and_reset(full, full_lambda):
+    """lambda's offset is the gain times the integrated SOC error, held at its bound (no wind-up:
+    it leaves the bound as soon as the error turns), and zeroed by reset."""
+    policy = NmpcPolicy(full, equivalence_factor=full_lambda, settings=with_full(lambda_integral_gain=2.0))
+    f, ref = policy.settings.full, full_lambda.soc_ref
+    for _ in range(1000):  # 0.1 below the reference for 1000 s: 2 x -100 would be -200
+        policy._integrate_soc(ref - 0.1)
+    assert policy.lambda_offset_g == pytest.approx(-f.lambda_offset_limit_g)
+    policy._integrate_soc(ref + 0.01)
+    assert policy.lambda_offset_g > -f.lambda_offset_limit_g
+    policy.reset()
+    assert policy.lambda_offset_g == 0.0
+    off = NmpcPolicy(full, equivalence_factor=full_lambda, settings=with_full(lambda_integral_gain=0.0))
+    off._integrate_soc(ref - 0.1)
+    assert off.lambda_offset_g == 0.0
+
+
+def test_the_integral_feedback_holds_charge_where_the_routes_lambda_drifts(full, full_lambda):
+    """UDDS drains the battery under the route's lambda (its restoring slope alone does not hold
+    it, NEC below -1 %); the integral feedback brings its final SOC back within J1711."""
+    udds = resolve_cycle("udds")
+    nec = {}
+    for gain in (0.0, 2.0):
+        policy = NmpcPolicy(
+            full, equivalence_factor=full_lambda, settings=with_full(lambda_integral_gain=gain)
+        )
+        nec[gain] = simulate(udds, policy, soc0=0.6).summary()["nec_pct"]
+    assert nec[0.0] < -1.0 and abs(nec[2.0]) <= 1.0, nec

@@ -189,15 +189,23 @@ def run_episode(
     the one ``config.lambda_file`` or the package gives (``NmpcPolicy``)."""
     from hevmpc.learn.dataset import engine_names, samples_frame
     from hevmpc.policies.nmpc import NmpcPolicy
+    from hevmpc.policies.nmpc_settings import default_nmpc_settings
     from hevmpc.sim.simulator import simulate
 
     full = is_full(vehicle)
     features = config.features or default_features(config.horizon, full)
+    # labels that are a function of the network's inputs: without the full operation's integral
+    # SOC feedback on lambda, whose state the network does not see (and the SOC resets would wind)
+    settings = default_nmpc_settings()
+    settings = settings.model_copy(
+        update={"full": settings.full.model_copy(update={"lambda_integral_gain": 0.0})}
+    )
     nmpc = NmpcPolicy(
         vehicle or Vehicle.default(),
         horizon=config.horizon,
         lambda_file=config.lambda_file,
         equivalence_factor=equivalence_factor,
+        settings=settings,
     )
     recorder = _Recorder(nmpc, features)
     drive = episode.drive

@@ -184,13 +184,10 @@ class FullNeuralPolicy(Policy):
         for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
             if i >= 0:
                 vec[i] = min(max(vec[i], lo), hi)
-        mode_inside = bool(((self._mode_lo <= xm) & (xm <= self._mode_hi)).all())
-        cause = self.split.ood_cause(x) if mode_inside else "box"
-        if cause is not None:
-            self.fallbacks += 1
-            self.split.fallbacks_by_cause[cause] += 1
-            d = self._rule.decide(obs)
-            return Decision(d.u, True, d.engine_on)
+        # each network's guard where its output is used: the mode's on every traction step, the
+        # split's (trained on engine-on samples only, so narrower) only when the engine is on
+        if not bool(((self._mode_lo <= xm) & (xm <= self._mode_hi)).all()):
+            return self._take_over(obs, "box")
         score = float(self.mode.forward(xm[None, :])[0, 0])
         running = obs.engine_on_time_s > 0.0
         on = score >= self.stop_below if running else score >= self.start_at
@@ -200,9 +197,19 @@ class FullNeuralPolicy(Policy):
             on = True
         if not on:
             return _OFF
+        cause = self.split.ood_cause(x)
+        if cause is not None:
+            return self._take_over(obs, cause)
         out = self.split.network_u0(x)
         u = out / obs.demand_torque_nm if self._torque_target else out
         return Decision(self._safe_split(u, obs), engine_on=True)
+
+    def _take_over(self, obs: Observation, cause: str) -> Decision:
+        """The full rule decides this step (an input outside a network's guard), counted."""
+        self.fallbacks += 1
+        self.split.fallbacks_by_cause[cause] += 1
+        d = self._rule.decide(obs)
+        return Decision(d.u, True, d.engine_on)
 
     def _safe_split(self, u: float, obs: Observation) -> float:
         """u within the engine-on range, at an engine torque the battery can take (else the

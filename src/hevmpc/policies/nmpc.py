@@ -206,6 +206,8 @@ class NmpcPolicy(Policy):
         self._guess: Guess | None = None
         self._schedule: np.ndarray | None = None
         """Full operation: the engine state of the kept plan (shifted with it)."""
+        self._soc_integral_s = 0.0
+        """Full operation: the integral of SOC - SOC_ref over the drive so far, SOC x s."""
         self.fallback_reasons: Counter[str] = Counter()
         """Fallback steps of the current drive, by reason."""
         self.solver.rescues.clear()
@@ -220,6 +222,7 @@ class NmpcPolicy(Policy):
         """Solve at ``obs``, apply u(0) or fall back; keep the plan."""
         if self._search is not None:
             self.last_step = self._step_full(obs, self._search)
+            self._integrate_soc(obs.soc)
             return self.last_step
         stage = StageData.from_preview(obs.preview, self.problem.horizon, self.settings.min_split_interval)
         soc = obs.soc
@@ -238,6 +241,30 @@ class NmpcPolicy(Policy):
 
     # -- full operation --------------------------------------------------------------------------
 
+    @property
+    def lambda_offset_g(self) -> float:
+        """Full operation: the integral feedback's term added to lambda(SOC) in this step, g per
+        unit SOC (``FullOperationSettings.lambda_integral_gain``), within its bound."""
+        f = self.settings.full
+        offset = f.lambda_integral_gain * self._soc_integral_s
+        return min(max(offset, -f.lambda_offset_limit_g), f.lambda_offset_limit_g)
+
+    def _integrate_soc(self, soc: float) -> None:
+        """Add this step's SOC error to the integral, unless the term sits at its bound and the
+        error pushes it further (anti-windup)."""
+        f = self.settings.full
+        if f.lambda_integral_gain == 0.0 or not math.isfinite(soc):
+            return
+        error = soc - self.problem.equivalence_factor.soc_ref
+        term = f.lambda_integral_gain * self._soc_integral_s
+        limit = f.lambda_offset_limit_g
+        if (term >= limit and error > 0) or (term <= -limit and error < 0):
+            return
+        dt = self.problem.sample_time_s
+        if f.lambda_integral_memory_s > 0.0:
+            self._soc_integral_s *= math.exp(-dt / f.lambda_integral_memory_s)
+        self._soc_integral_s += error * dt
+
     def _step_full(self, obs: Observation, search: ScheduleSearch) -> NmpcStep:
         """``step`` in full operation: the cheapest engine-state schedule and its plan."""
         n = self.problem.horizon
@@ -247,7 +274,8 @@ class NmpcPolicy(Policy):
         soc = obs.soc
         if not (math.isfinite(soc) and np.isfinite(obs.preview.demand_torque_nm).all()):
             return self._fall_back_full(obs, search, "non-finite-input", None)
-        schedules = search.schedules(obs)
+        offset = self.lambda_offset_g
+        schedules = search.schedules(obs, offset)
         if not schedules:
             return self._fall_back_full(obs, search, "no-admissible-schedule", None)
         m = self.settings.full.candidates
@@ -256,7 +284,7 @@ class NmpcPolicy(Policy):
         tried = 0
         for schedule in schedules[:m] if m else schedules:
             stage = StageData.for_schedule(
-                obs.preview, n, self.settings.min_split_interval, schedule.engine_on
+                obs.preview, n, self.settings.min_split_interval, schedule.engine_on, offset
             )
             if not stage.finite:
                 continue

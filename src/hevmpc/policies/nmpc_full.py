@@ -146,8 +146,9 @@ class ScheduleSearch:
         remaining = float(self.vehicle.params.operation.min_engine_on_s) - engine_on_time_s
         return max(1, math.ceil(remaining / self.dt - TIME_TOLERANCE_S))
 
-    def schedules(self, obs: Observation) -> list[Schedule]:
-        """The admissible schedules from ``obs``, cheapest screening cost first."""
+    def schedules(self, obs: Observation, lambda_offset_g: float = 0.0) -> list[Schedule]:
+        """The admissible schedules from ``obs``, cheapest screening cost first (lambda(SOC) plus
+        ``lambda_offset_g``, as the NLP prices the battery)."""
         pv = obs.preview
         td = pv.demand_torque_nm
         moving = pv.moving.astype(bool)
@@ -155,7 +156,7 @@ class ScheduleSearch:
         soc = obs.soc
         v = self.vehicle
         p_lo, p_hi = self.plant.power_bounds_w(soc)
-        lam = float(self.lam(soc))
+        lam = float(self.lam(soc)) + lambda_offset_g
         off_ok, off_power = self.motor_alone(obs)
         c_off = np.where(off_ok, lam * (self._soc_next(soc, off_power) - soc), np.inf)
         # the engine on at a grid of engine torques

@@ -25,7 +25,8 @@ then a bound of the NLP (charging is no longer capped by the model), and the acc
 to the battery power of every step.
 
 Battery power Pb = Pb(Tm, wm) (Eq. 2) <= P_max, SOC(k+1) = f(SOC(k), Pb) (Eq. 3), and the stage
-cost is fuel [g] + lambda(SOC(k)) (SOC(k+1) - SOC(k)) (Eq. 4 with Eq. 7's lambda). The model
+cost is fuel [g] + lambda(SOC(k)) (SOC(k+1) - SOC(k)) (Eq. 4 with Eq. 7's lambda; in full operation
+lambda(SOC(k)) + the solve's ``lambda_offset_g``, one more NLP parameter). The model
 functions come from ``vehicle.control_model`` or ``hevmpc.vehicle.smooth_model.smooth_model(vehicle)``,
 which have the same interface; the NLP is the same for both, and nothing here re-types an
 equation.
@@ -202,6 +203,16 @@ class StageData:
     """Steps where u matters (moving, positive demand)."""
     finite: bool
     """Every parameter and bound is a finite number (else no solve is attempted)."""
+    lambda_offset_g: float = 0.0
+    """Full operation: added to lambda(SOC) over the whole horizon, g per unit SOC (the NMPC's
+    integral SOC feedback, ``FullOperationSettings.lambda_integral_gain``); the paper NLP has no
+    such parameter."""
+
+    def nlp_parameters(self, full: bool) -> FloatArray:
+        """The NLP's parameter vector: the stage columns one after another, and in full operation
+        the lambda offset after them."""
+        p = self.parameters.ravel(order="F")
+        return np.append(p, self.lambda_offset_g) if full else p
 
     @classmethod
     def from_preview(cls, preview: Preview, horizon: int, min_interval: float) -> StageData:
@@ -238,7 +249,12 @@ class StageData:
 
     @classmethod
     def for_schedule(
-        cls, preview: Preview, horizon: int, min_interval: float, engine_on: NDArray[np.bool_]
+        cls,
+        preview: Preview,
+        horizon: int,
+        min_interval: float,
+        engine_on: NDArray[np.bool_],
+        lambda_offset_g: float = 0.0,
     ) -> StageData:
         """``from_preview`` in full-hybrid operation for the engine-state schedule ``engine_on``
         (one flag per step of the horizon): a traction step with the engine off drives on the
@@ -259,4 +275,4 @@ class StageData:
         u_lower = np.where(on, np.maximum(0.0, 1.0 - preview.motor_max_torque_nm * inverse_td), 0.0)
         u_lower = np.minimum(u_lower, np.maximum(u_upper - min_interval, 0.0))
         finite = bool(np.isfinite(p.sum() + u_lower.sum() + u_upper.sum()))
-        return cls(p, u_lower, u_upper, on, finite)
+        return cls(p, u_lower, u_upper, on, finite, lambda_offset_g)

@@ -117,6 +117,19 @@ class FullOperationSettings(_Frozen):
     switches: int = Field(ge=1, le=2)
     """Engine-state switches a schedule may make over the horizon (1: one start or one stop;
     2: also a run of the other state in between)."""
+    lambda_integral_gain: float = Field(ge=0)
+    """g per unit SOC, per unit SOC x s: the integral SOC feedback on lambda. Each drive the
+    NMPC adds ``lambda_integral_gain`` x the integral of SOC - SOC_ref over the drive so far to
+    lambda(SOC), in its screening and its NLP (0: none). A drive whose power demand differs from
+    the route lambda was fitted on drifts with lambda(SOC)'s restoring slope alone; the integral
+    moves lambda onto the drive's own, as the A-ECMS's PI law does with its factor."""
+    lambda_integral_memory_s: float = Field(ge=0)
+    """Time constant of the integral's forgetting, s (0: none, the plain integral): each step the
+    integral decays by exp(-dt / memory) before the step's error adds, so a drain early in a
+    drive does not hold lambda up through a later highway phase that charges by itself."""
+    lambda_offset_limit_g: float = Field(ge=0)
+    """The integral term's bound, g per unit SOC (either sign); the integral holds while the
+    term sits at it and the SOC error would push it further (anti-windup)."""
 
 
 class NmpcSettings(_Frozen):

@@ -223,6 +223,8 @@ class NmpcSolver:
         n = self._n
         lam = p.equivalence_factor
         params = ca.SX.sym("p", len(STAGE_PARAMETERS), n)
+        # full operation: lambda(SOC) + an offset, the same over the horizon (StageData.nlp_parameters)
+        offset = ca.SX.sym("lambda_offset_g") if p.full else ca.SX(0)
         driving = STAGE_PARAMETERS.index("driving")
         soc = [ca.SX.sym(f"soc_{k}") for k in range(n + 1)]
         u = [ca.SX.sym(f"u_{k}") for k in range(n)]
@@ -233,7 +235,8 @@ class NmpcSolver:
         for k in range(n):
             soc_next, fuel_g, power = self.stage(soc[k], u[k], params[:, k])
             idle = 1 - params[driving, k]
-            cost += fuel_g + lam(soc[k]) * (soc_next - soc[k]) + p.idle_split_weight_g * idle * u[k] * u[k]
+            lam_k = lam(soc[k]) + offset if p.full else lam(soc[k])
+            cost += fuel_g + lam_k * (soc_next - soc[k]) + p.idle_split_weight_g * idle * u[k] * u[k]
             if p.soft:
                 # quadratic penalty below the floor: C1, no slack variable, no extra row
                 shortfall = ca.fmax(soc_floor - soc[k + 1], 0)
@@ -242,7 +245,8 @@ class NmpcSolver:
             # battery power relative to its limit: a row of order one (fatrop does not rescale)
             g += [soc[k + 1] - soc_next, power / p.power_limit_w]
         w.append(soc[n])
-        return {"x": ca.vertcat(*w), "p": ca.vec(params), "f": cost, "g": ca.vertcat(*g)}
+        nlp_p = ca.vertcat(ca.vec(params), offset) if p.full else ca.vec(params)
+        return {"x": ca.vertcat(*w), "p": nlp_p, "f": cost, "g": ca.vertcat(*g)}
 
     def _seed_function(self) -> ca.Function:
         """(SOC, u lower, u upper, stage parameters) -> (cost g, SOC next, battery power W) of each
@@ -487,7 +491,7 @@ class NmpcSolver:
             )
         args: dict[str, Any] = {
             "x0": w0,
-            "p": stage.parameters.ravel(order="F"),
+            "p": stage.nlp_parameters(self.problem.full),
             "lbx": lbx,
             "ubx": ubx,
             "lbg": self._lbg_dm,
@@ -539,7 +543,7 @@ class NmpcSolver:
     ) -> NmpcSolution:
         """``_attempt`` on the compiled SQP: the same inputs, the same checks, the status CasADi
         would report."""
-        params = stage.parameters.ravel(order="F")
+        params = stage.nlp_parameters(self.problem.full)
         answer = compiled.solve(
             w0, params, lbx, ubx, *((lam_x0, lam_g0) if send_multipliers else (None, None))
         )

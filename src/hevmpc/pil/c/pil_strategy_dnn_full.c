@@ -82,6 +82,14 @@ static double safe_split(double u, const pil_obs *obs)
     return te[nearest] / td;
 }
 
+/* an input outside a network's guard: the full rule decides this step */
+static void take_over(const pil_obs *obs, pil_decision *decision)
+{
+    pil_rule_full_decide(obs, decision);
+    decision->fallback = 1.0;
+    decision->source = PIL_SOURCE_RULE;
+}
+
 void pil_controller_reset(void) { braking_idle_s = 0.0; }
 
 void pil_controller_step(const pil_obs *obs, pil_decision *decision)
@@ -111,15 +119,10 @@ void pil_controller_step(const pil_obs *obs, pil_decision *decision)
              PIL_DNN_TIME_HIGH, x);
     features(obs, pil_dnn_mode_feature_offset, PIL_DNN_MODE_N_FEATURES, PIL_DNN_MODE_TIME_INDEX,
              PIL_DNN_MODE_TIME_LOW, PIL_DNN_MODE_TIME_HIGH, xm);
-    outside = !inside(xm, pil_dnn_mode_lower, pil_dnn_mode_upper, PIL_DNN_MODE_N_FEATURES)
-              || !inside(x, pil_dnn_lower, pil_dnn_upper, PIL_DNN_N_FEATURES);
-#if PIL_DNN_DISTANCE_GUARD
-    if (!outside) outside = too_far(x);
-#endif
-    if (outside) {
-        pil_rule_full_decide(obs, decision);
-        decision->fallback = 1.0;
-        decision->source = PIL_SOURCE_RULE;
+    /* each network's guard where its output is used: the mode's on every traction step, the
+     * split's (trained on engine-on samples only) only when the engine is on */
+    if (!inside(xm, pil_dnn_mode_lower, pil_dnn_mode_upper, PIL_DNN_MODE_N_FEATURES)) {
+        take_over(obs, decision);
         return;
     }
     hevmpc_mode_eval(xm, mode);
@@ -128,6 +131,14 @@ void pil_controller_step(const pil_obs *obs, pil_decision *decision)
     if (!on && !pil_full_engine_off_ok(obs)) on = 1; /* the motor alone cannot, or the minimum on-time */
     if (!on) {
         request(decision, 0.0, PIL_ENGINE_OFF, PIL_SOURCE_NETWORK);
+        return;
+    }
+    outside = !inside(x, pil_dnn_lower, pil_dnn_upper, PIL_DNN_N_FEATURES);
+#if PIL_DNN_DISTANCE_GUARD
+    if (!outside) outside = too_far(x);
+#endif
+    if (outside) {
+        take_over(obs, decision);
         return;
     }
     hevmpc_policy_eval(x, split);
