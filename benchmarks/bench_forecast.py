@@ -8,10 +8,12 @@ limits through ``Vehicle.demand_from_speed``, done once before the closed loop),
 ``--study`` prints instead the measurements of docs/preview.md: the forecasts' speed RMSE by
 horizon step on the built-in trained and untrained drives and the standard cycles (pooled over
 each set's steps), and the NMPC (N = 10) with each preview on route-untrained-01, -02 and UDDS:
-fuel against the DP held to the run's own final SOC, violations and fallbacks.
+fuel against the DP held to the run's own final SOC, violations and fallbacks. ``--figure PNG``
+writes the RMSE table as the forecast-quality figure (``docs/figures/forecast_rmse.png``), without
+the closed-loop runs.
 
     .venv/bin/python benchmarks/bench_forecast.py [--cycle route-untrained-01] [--horizon 10]
-                                                  [--repeats 3] [--study]
+                                                  [--repeats 3] [--study] [--figure PNG]
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import argparse
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +34,7 @@ from hevmpc.preview import (
     Forecaster,
     forecast_preview,
     make_forecaster,
+    pooled_rmse_mps,
     shipped_predictor,
 )
 from hevmpc.preview.predictor import route_of
@@ -63,7 +67,11 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--study", action="store_true", help="RMSE and closed-loop tables instead")
+    parser.add_argument("--figure", type=Path, help="write the RMSE figure to this PNG instead")
     args = parser.parse_args()
+    if args.figure is not None:
+        rmse_figure(args.horizon, args.figure)
+        return
     if args.study:
         study(args.horizon)
         return
@@ -112,32 +120,50 @@ def _previews() -> list[tuple[str, Forecaster | None]]:
     ]
 
 
+SETS = {
+    "trained (route-trained-01..06)": [f"route-trained-{i:02d}" for i in range(1, 7)],
+    "untrained (route-untrained-01..02)": ["route-untrained-01", "route-untrained-02"],
+    "standard (udds, hwfet, wltc3)": ["udds", "hwfet", "wltc3"],
+}
+"""The drive sets of the RMSE table (the shipped chain, network and tau were fitted on the first)."""
+
+
+def rmse_by_set(horizon: int) -> dict[str, dict[str, list[float]]]:
+    """Each forecaster's speed RMSE by horizon step, pooled over each set's steps."""
+    out: dict[str, dict[str, list[float]]] = {}
+    for label, names in SETS.items():
+        cycles = [resolve_cycle(n) for n in names]
+        out[label] = {}
+        for kind, forecaster in _previews()[1:]:
+            assert forecaster is not None
+            out[label][kind.replace("markov-sampled", "markov, sampled")] = pooled_rmse_mps(
+                forecaster, cycles, horizon
+            )
+    return out
+
+
+def rmse_figure(horizon: int, path: Path) -> None:
+    """The RMSE table as the forecast-quality figure (``hevmpc.reports.figures.forecast_rmse``)."""
+    from hevmpc.reports.figures import forecast_rmse
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    forecast_rmse(
+        rmse_by_set(horizon),
+        f"Forecast quality, N = {horizon}: shipped markov and nn, fitted on route-trained-01..06",
+        path,
+    )
+    print(f"wrote {path}")
+
+
 def study(horizon: int) -> None:
     from hevmpc.dp.reference import dp_reference
     from hevmpc.policies import make_policy
-    from hevmpc.preview import forecast_drive
-    from hevmpc.preview.forecasters import true_future
     from hevmpc.sim.simulator import simulate
 
-    sets = {
-        "trained (route-trained-01..06)": [f"route-trained-{i:02d}" for i in range(1, 7)],
-        "untrained (route-untrained-01..02)": ["route-untrained-01", "route-untrained-02"],
-        "standard (udds, hwfet, wltc3)": ["udds", "hwfet", "wltc3"],
-    }
     print(f"speed RMSE (m/s) by horizon step j = 1 .. {horizon - 1} (j = 0 is exact), N = {horizon}")
-    for label, names in sets.items():
-        cycles = [resolve_cycle(n) for n in names]
+    for label, by_kind in rmse_by_set(horizon).items():
         print(label)
-        for kind, forecaster in _previews()[1:]:
-            assert forecaster is not None
-            sq = np.zeros(horizon)
-            count = np.zeros(horizon)
-            for cycle in cycles:
-                speed, _ = forecast_drive(forecaster, cycle, horizon, route_known=route_of(cycle) is not None)
-                err = (speed - true_future(cycle, horizon)) ** 2
-                sq += np.nansum(err, axis=0)
-                count += np.isfinite(err).sum(axis=0)
-            rmse = np.sqrt(sq / count)
+        for kind, rmse in by_kind.items():
             print(f"  {kind:<15} " + " ".join(f"{x:5.2f}" for x in rmse[1:]))
     vehicle = Vehicle.default()
     policy = make_policy("nmpc", vehicle, horizon=horizon)

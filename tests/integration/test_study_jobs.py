@@ -29,7 +29,7 @@ TIMING = "compute_us"
 
 def _small_study(path: Path) -> Path:
     """The default study on two drives, three strategies, a coarse DP grid, no ablations, no
-    PIL: drives, dp, evaluate (6 runs) and report in about 15 s."""
+    forecast preview, no PIL: drives, dp, evaluate (6 runs) and report in about 15 s."""
     text = resources.files("hevmpc.experiments").joinpath("default_study.toml").read_text()
     values = {
         ("drives", "n_drives"): str(N_DRIVES),
@@ -41,6 +41,7 @@ def _small_study(path: Path) -> Path:
         ("ablation", "nmpc_models"): "[]",
         ("ablation", "nmpc_paper_lambda"): "false",
         ("ablation", "dnn_seeds"): "[]",
+        ("preview", "forecasters"): "[]",
         ("pil", "enabled"): "false",
     }
     section, lines = "", []

@@ -102,6 +102,37 @@ class AblationConfig(_Section):
     """Training seeds besides ``[train] seed``, each on the structure the main training chose."""
 
 
+PreviewKind = Literal["constant", "decay", "markov", "nn"]
+"""A causal forecaster of the preview (``hevmpc.preview``; docs/preview.md): ``perfect``, the
+study's own evaluation, is the reference every row of the preview table is set against."""
+
+
+class PreviewConfig(_Section):
+    """``[preview]``: the study's NMPC and DNN (those of ``[evaluate] strategies``) again on the
+    route drives with a forecast instead of the true future (the report's preview table, beside
+    the perfect preview and the A-ECMS, which reads no preview)."""
+
+    forecasters: list[PreviewKind]
+    """Forecast kinds run (empty: no preview stage). ``decay``, ``markov`` and ``nn`` are fitted
+    on the study's trained drives (``hevmpc predict fit``); ``constant`` needs nothing."""
+    drive_sets: list[Literal["trained", "untrained"]] = Field(min_length=1)
+    """The route drives run on each forecast (all drives of each set listed)."""
+    nn_iterations: int = Field(ge=1)
+    """Full-batch Adam iterations of the ``nn`` fit (the shipped network's: 3,000)."""
+
+    @model_validator(mode="after")
+    def _check_unique(self) -> PreviewConfig:
+        lists: tuple[tuple[str, list[str]], ...] = (
+            ("forecasters", list(self.forecasters)),
+            ("drive_sets", list(self.drive_sets)),
+        )
+        for key, values in lists:
+            doubled = sorted({k for k in values if values.count(k) > 1})
+            if doubled:
+                raise ValueError(f"{key}: {', '.join(doubled)} listed twice")
+        return self
+
+
 class PilConfig(_Section):
     """``[pil]``: the processor-in-the-loop stage."""
 
@@ -129,6 +160,12 @@ class QuickConfig(_Section):
     train_quick: bool
     standard_cycles: list[str]
     pil_steps: int
+    preview_forecasters: list[PreviewKind]
+    """``[preview] forecasters`` on the quick budget."""
+    preview_drive_sets: list[Literal["trained", "untrained"]] = Field(min_length=1)
+    """``[preview] drive_sets`` on the quick budget."""
+    preview_nn_iterations: int = Field(ge=1)
+    """``[preview] nn_iterations`` on the quick budget."""
 
 
 class StudyConfig(_Section):
@@ -143,6 +180,7 @@ class StudyConfig(_Section):
     train: TrainConfig
     evaluate: EvaluateConfig
     ablation: AblationConfig
+    preview: PreviewConfig
     pil: PilConfig
     quick: QuickConfig
     budget: Literal["full", "quick"] = "full"
@@ -186,6 +224,11 @@ class StudyConfig(_Section):
                 "train": self.train.model_copy(update={"quick": q.train_quick}),
                 "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),
                 "pil": self.pil.model_copy(update={"steps": q.pil_steps}),
+                "preview": PreviewConfig(
+                    forecasters=q.preview_forecasters,
+                    drive_sets=q.preview_drive_sets,
+                    nn_iterations=q.preview_nn_iterations,
+                ),
                 "ablation": self.ablation
                 if q.ablations
                 else AblationConfig(nmpc_horizons=[], nmpc_models=[], nmpc_paper_lambda=False, dnn_seeds=[]),

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.policies import make_policy
+from hevmpc.preview import PERFECT, make_forecaster
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -46,11 +47,16 @@ class EvalJob:
     """The vehicle, or a built-in vehicle name or vehicle file (resolved in the worker)."""
     variant: str = ""
     """Empty for the study's own run of the strategy; else the ablation it belongs to (``N=1``,
-    ``polynomial``, ``paper lambda``, ``seed 12``)."""
+    ``polynomial``, ``paper lambda``, ``seed 12``) or the forecast it runs on (``preview markov``)."""
     model: str | None = None
     """NMPC prediction model (``polynomial`` or ``smooth``); None: the settings' default."""
     dp_grid: tuple[int, int] | None = None
     """(SOC points, split points) of the run's equal-final-SOC DP reference; None: no reference."""
+    preview: str = PERFECT
+    """The preview's kind (``hevmpc.preview.PREVIEW_KINDS``): the cycle's true future or a forecast."""
+    predictor: str | None = None
+    """The predictor folder of a fitted kind (``markov``, ``nn``; read in the worker); None: the
+    kind's default (``hevmpc.preview.make_forecaster``)."""
 
     @property
     def label(self) -> str:
@@ -94,7 +100,14 @@ def run_job(job: EvalJob) -> EvalRun:
 
     vehicle = resolve_vehicle(job.vehicle) if isinstance(job.vehicle, str) else job.vehicle
     policy = make_policy(job.strategy, vehicle, **policy_options(job))
-    trajectory = simulate(job.cycle, policy, soc0=job.soc0, horizon=job.horizon)
+    forecaster = make_forecaster(job.preview, job.predictor)
+    trajectory = simulate(
+        job.cycle,
+        policy,
+        soc0=job.soc0,
+        horizon=job.horizon,
+        preview=PERFECT if forecaster is None else forecaster,
+    )
     summary = trajectory.summary()
     if job.dp_grid is not None:
         from hevmpc.dp.reference import add_reference, dp_reference

@@ -7,12 +7,15 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hevmpc.experiments.config import StudyConfig
 from hevmpc.experiments.pipeline import Stage, StageContext, code_version
 from hevmpc.progress import progress_enabled
 from hevmpc.vehicle.vehicle import Vehicle
+
+if TYPE_CHECKING:
+    from hevmpc.experiments.evaluate import EvalJob
 
 DRIVES_DIR = "drives"
 
@@ -178,12 +181,60 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     return summary
 
 
+def _job_inputs(ctx: StageContext) -> dict[str, Any]:
+    """What every evaluation job of the study shares: the initial SOC, the horizon, the NMPC's
+    lambda, the DNN's policy, the vehicle and the DP reference's grid."""
+    c = ctx.config.evaluate
+    # absolute: a worker of a cluster has its own working folder (it reads the inputs from a file
+    # system shared at the same path)
+    dp_dir = ctx.inputs["dp"].resolve() if "dp" in ctx.inputs else None
+    train_dir = ctx.inputs["train"].resolve() if "train" in ctx.inputs else None
+    return {
+        "soc0": c.soc0,
+        "horizon": ctx.config.nmpc.horizon,
+        "lambda_file": str(dp_dir / "lambda.json") if dp_dir else None,
+        "policy_dir": str(train_dir / POLICY_DIR) if train_dir else None,
+        "vehicle": study_vehicle(ctx.config),  # built here: a worker needs no vehicle file
+        "dp_grid": (ctx.config.dp.soc_points, ctx.config.dp.split_points) if c.dp_reference else None,
+    }
+
+
+def _run_stored(ctx: StageContext, jobs: list[EvalJob], scratch: Path, traces: Path) -> list[dict[str, Any]]:
+    """Run the jobs, each finished one kept in the scratch (``parts``; its trace in ``traces``):
+    an interrupted run resumes there; the traces linked into the stage's ``traces``, the
+    summaries written to its ``results.json``."""
+    from hevmpc.experiments.evaluate import run_jobs, write_results
+
+    results = run_jobs(
+        jobs,
+        workers=_workers(ctx),
+        scheduler=ctx.scheduler,
+        parts=scratch / "parts",
+        progress=progress_enabled(ctx.quiet),
+    )
+    # linked, not moved: the scratch stays whole until the stage is in place (a kill in between
+    # resumes with every trace)
+    shutil.copytree(traces, ctx.out_dir / "traces", copy_function=os.link)
+    if ctx.work_dir is None:
+        shutil.rmtree(scratch)
+    write_results(ctx.out_dir / "results.json", results)
+    return results
+
+
+def _traces_dir(scratch: Path) -> Path:
+    traces = scratch / "traces"
+    traces.mkdir(parents=True, exist_ok=True)
+    for stale in traces.glob(".*.tmp-*"):  # a trace half-written by a killed run
+        stale.unlink()
+    return traces
+
+
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
     """Every strategy on every drive and standard cycle, the ablation variants beside them, each
     run with its equal-final-SOC DP reference."""
     from hevmpc.cycles.route import DriveSet
     from hevmpc.cycles.standard import standard_cycle
-    from hevmpc.experiments.evaluate import EvalJob, run_jobs, write_results
+    from hevmpc.experiments.evaluate import EvalJob
 
     c = ctx.config.evaluate
     drive_set = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR)
@@ -191,19 +242,11 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     cycles += [(standard_cycle(name), "standard") for name in c.standard_cycles]
     # finished runs (parts, traces) are kept in the stage's scratch: an interrupted run resumes there
     scratch = ctx.work_dir or ctx.out_dir / ".work"
-    traces = scratch / "traces"
-    traces.mkdir(parents=True, exist_ok=True)
-    for stale in traces.glob(".*.tmp-*"):  # a trace half-written by a killed run
-        stale.unlink()
-    # absolute: a worker of a cluster has its own working folder (it reads the inputs from a file
-    # system shared at the same path)
+    traces = _traces_dir(scratch)
+    common = _job_inputs(ctx)
     dp_dir = ctx.inputs["dp"].resolve() if "dp" in ctx.inputs else None
     train_dir = ctx.inputs["train"].resolve() if "train" in ctx.inputs else None
-    lambda_file = str(dp_dir / "lambda.json") if dp_dir else None
-    policy_dir = str(train_dir / POLICY_DIR) if train_dir else None
     horizon = ctx.config.nmpc.horizon
-    dp_grid = (ctx.config.dp.soc_points, ctx.config.dp.split_points) if c.dp_reference else None
-    vehicle = study_vehicle(ctx.config)  # built here: a worker needs no vehicle file
     # (strategy, variant, overrides) of every run on every cycle
     runs: list[tuple[str, str, dict[str, Any]]] = [(strategy, "", {}) for strategy in c.strategies]
     a = ctx.config.ablation
@@ -221,34 +264,126 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     for cycle, drive_set_name in cycles:
         for strategy, variant, overrides in runs:
             job = {
+                **common,
                 "cycle": cycle,
                 "drive_set": drive_set_name,
                 "strategy": strategy,
-                "soc0": c.soc0,
-                "horizon": horizon,
-                "lambda_file": lambda_file,
-                "policy_dir": policy_dir,
                 "trace_dir": str(traces),
-                "vehicle": vehicle,
                 "variant": variant,
-                "dp_grid": dp_grid,
                 **overrides,
             }
             jobs.append(EvalJob(**job))
-    results = run_jobs(
-        jobs,
-        workers=_workers(ctx),
-        scheduler=ctx.scheduler,
-        parts=scratch / "parts",
-        progress=progress_enabled(ctx.quiet),
-    )
-    # linked, not moved: the scratch stays whole until the stage is in place (a kill in between
-    # resumes with every trace)
-    shutil.copytree(traces, ctx.out_dir / "traces", copy_function=os.link)
-    if ctx.work_dir is None:
-        shutil.rmtree(scratch)
-    write_results(ctx.out_dir / "results.json", results)
+    results = _run_stored(ctx, jobs, scratch, traces)
     return {"runs": len(results)}
+
+
+PREVIEW_STRATEGIES = ("nmpc", "dnn")
+"""The study's strategies that read a preview (the A-ECMS, the ECMS and the rule read none; the
+DP knows the whole drive)."""
+PREDICTORS_DIR = "predictors"
+RMSE_JSON = "rmse.json"
+
+
+def preview_strategies(config: StudyConfig) -> list[str]:
+    """The strategies the preview stage runs on a forecast: the study's NMPC and DNN."""
+    return [s for s in PREVIEW_STRATEGIES if s in config.evaluate.strategies]
+
+
+FIT_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""The forecasters' fit (``hevmpc predict fit``) with its BLAS on one thread: the network's
+full-batch products are small, and on the loaded 2-core machine two BLAS threads made 30
+iterations on four drives take 22 s against 2.3 s on one."""
+
+
+def _fitted_predictors(ctx: StageContext, scratch: Path) -> dict[str, str | None]:
+    """Each ``[preview] forecasters`` kind's predictor folder: the fitted kinds fitted on the
+    trained drives by ``hevmpc predict fit`` in a process of its own (``FIT_ENV``), kept in the
+    scratch (a resumed stage does not fit them again); None for ``constant``."""
+    import subprocess
+    import sys
+
+    from hevmpc.outputs import TMP_INFIX, remove_stale, replace_dir
+    from hevmpc.preview.predictor import FITTED_KINDS, PREDICTOR_FILE
+
+    c = ctx.config.preview
+    drives = (ctx.inputs["drives"] / DRIVES_DIR).resolve()
+    paths: dict[str, str | None] = {}
+    for kind in c.forecasters:
+        if kind not in FITTED_KINDS:
+            paths[kind] = None
+            continue
+        folder = scratch / PREDICTORS_DIR / kind
+        if not (folder / PREDICTOR_FILE).is_file():
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            prefix = f".{kind}{TMP_INFIX}"
+            remove_stale(folder.parent, prefix)  # one a killed run left
+            tmp = folder.parent / f"{prefix}{os.getpid()}"
+            command = [sys.executable, "-m", "hevmpc", "predict", "fit", "--kind", kind]
+            command += ["--drives", str(drives), "--horizon", str(ctx.config.nmpc.horizon)]
+            command += ["--iterations", str(c.nn_iterations), "--out", str(tmp), "--force"]
+            done = subprocess.run(
+                command, capture_output=True, text=True, env={**os.environ, **FIT_ENV}, check=False
+            )
+            if done.returncode != 0:
+                raise RuntimeError(f"fitting the {kind} forecaster failed: {done.stderr.strip()}")
+            replace_dir(tmp, folder)
+        paths[kind] = str(folder.resolve())
+    return paths
+
+
+def _preview(ctx: StageContext) -> dict[str, Any]:
+    """The study's NMPC and DNN on every drive of ``[preview] drive_sets`` with each ``[preview]``
+    forecast, each run with its equal-final-SOC DP reference (``results.json``; the perfect
+    preview's runs are the evaluate stage's); the fitted forecasters (``predictors/KIND``) and
+    each forecast's speed RMSE by horizon step on the trained and untrained drives and the
+    standard cycles (``rmse.json``)."""
+    from hevmpc.cycles.route import DriveSet
+    from hevmpc.cycles.standard import standard_cycle
+    from hevmpc.experiments.evaluate import EvalJob
+    from hevmpc.preview import make_forecaster, pooled_rmse_mps
+
+    c = ctx.config.preview
+    drive_set = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR)
+    scratch = ctx.work_dir or ctx.out_dir / ".work"
+    scratch.mkdir(parents=True, exist_ok=True)
+    predictors = _fitted_predictors(ctx, scratch)
+    horizon = ctx.config.nmpc.horizon
+    sets = {
+        "trained": drive_set.trained,
+        "untrained": drive_set.untrained,
+        "standard": [standard_cycle(name) for name in ctx.config.evaluate.standard_cycles],
+    }
+    rmse: dict[str, dict[str, list[float]]] = {}
+    for name, cycles in sets.items():
+        if cycles:
+            rmse[name] = {}
+            for kind in c.forecasters:
+                forecaster = make_forecaster(kind, predictors[kind])
+                assert forecaster is not None  # never perfect
+                rmse[name][kind] = pooled_rmse_mps(forecaster, cycles, horizon)
+    traces = _traces_dir(scratch)
+    common = _job_inputs(ctx)
+    jobs = [
+        EvalJob(
+            **common,
+            cycle=cycle,
+            drive_set=name,
+            strategy=strategy,
+            trace_dir=str(traces),
+            variant=f"preview {kind}",
+            preview=kind,
+            predictor=predictors[kind],
+        )
+        for name in c.drive_sets
+        for cycle in sets[name]
+        for strategy in preview_strategies(ctx.config)
+        for kind in c.forecasters
+    ]
+    if (scratch / PREDICTORS_DIR).is_dir():  # kept with the stage (the scratch goes once it is done)
+        shutil.copytree(scratch / PREDICTORS_DIR, ctx.out_dir / PREDICTORS_DIR)
+    results = _run_stored(ctx, jobs, scratch, traces)
+    (ctx.out_dir / RMSE_JSON).write_text(json.dumps({"horizon": horizon, "rmse_mps": rmse}, indent=2) + "\n")
+    return {"runs": len(results), "forecasters": list(c.forecasters)}
 
 
 def _workers(ctx: StageContext) -> int:
@@ -349,6 +484,10 @@ def _report(ctx: StageContext) -> dict[str, Any]:
             f"{lam['form']}: lambda0 {lam['lambda0']:.1f} g/SOC, kb {lam['kb']:.0f}, ka {lam['ka']:.0f} "
             f"at SOC_ref {lam['soc_ref']} ({lam.get('source', {}).get('method', 'average_drive')})"
         )
+    preview_results, preview_rmse = None, None
+    if "preview" in ctx.inputs:
+        preview_results = json.loads((ctx.inputs["preview"] / "results.json").read_text())
+        preview_rmse = json.loads((ctx.inputs["preview"] / RMSE_JSON).read_text())
     index = build_report(
         ctx.out_dir / "report",
         results,
@@ -360,6 +499,8 @@ def _report(ctx: StageContext) -> dict[str, Any]:
         fronts=_fronts(ctx, results),
         vehicle=study_vehicle(ctx.config),
         quick=ctx.config.budget == "quick",
+        preview_results=preview_results,
+        preview_rmse=preview_rmse,
     )
     return {"index": str(index.relative_to(ctx.out_dir))}
 
@@ -419,6 +560,26 @@ def study_stages(config: StudyConfig) -> list[Stage]:
         )
     )
     report_inputs = ["evaluate", *upstream]
+    if config.preview.forecasters and preview_strategies(config):
+        stages.append(
+            Stage(
+                "preview",
+                tuple(upstream),
+                lambda c: {
+                    **c.preview.model_dump(),
+                    "strategies": preview_strategies(c),
+                    "soc0": c.evaluate.soc0,
+                    "dp_reference": c.evaluate.dp_reference,
+                    "standard_cycles": c.evaluate.standard_cycles,
+                    "horizon": c.nmpc.horizon,
+                    "grid": [c.dp.soc_points, c.dp.split_points],
+                    "vehicle": _vehicle_key(c),
+                },
+                _preview,
+                "the NMPC and the DNN on a forecast preview",
+            )
+        )
+        report_inputs.append("preview")
     if config.pil.enabled and strategies & {"rule", "dnn", "nmpc"}:
         pil_inputs = ("train",) if "dnn" in strategies else ()
         stages.append(

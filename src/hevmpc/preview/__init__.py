@@ -25,11 +25,14 @@ from hevmpc.preview.predictor import (
     PERFECT,
     PREVIEW_KINDS,
     ForecastPreview,
+    fit_forecaster,
     forecast_preview,
     load_predictor,
     make_forecaster,
+    pooled_rmse_mps,
     save_predictor,
     shipped_predictor,
+    training_route,
 )
 
 __all__ = [
@@ -45,6 +48,7 @@ __all__ = [
     "MarkovForecaster",
     "NeuralForecaster",
     "fit_decay",
+    "fit_forecaster",
     "fit_markov",
     "fit_neural",
     "forecast_drive",
@@ -52,6 +56,8 @@ __all__ = [
     "forecast_rmse_mps",
     "load_predictor",
     "make_forecaster",
+    "pooled_rmse_mps",
     "save_predictor",
     "shipped_predictor",
+    "training_route",
 ]

@@ -10,9 +10,14 @@ import typer
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.outputs import atomic_output_dir, check_output_dir
-from hevmpc.preview.forecasters import DecayForecaster, MarkovForecaster, fit_decay, fit_markov
-from hevmpc.preview.neural import NeuralForecaster, fit_neural
-from hevmpc.preview.predictor import FITTED_KINDS, PREDICTOR_FILE, route_of, save_predictor
+from hevmpc.preview.neural import FIT_ITERATIONS
+from hevmpc.preview.predictor import (
+    FITTED_KINDS,
+    PREDICTOR_FILE,
+    fit_forecaster,
+    save_predictor,
+    training_route,
+)
 
 predict_app = typer.Typer(no_args_is_help=True, help="Forecasters of the preview (imperfect preview).")
 
@@ -39,8 +44,7 @@ def _drives(folder: Path | None) -> tuple[list[Cycle], str | None]:
         drives = [Cycle.from_csv(path) for path in sorted(folder.glob("*.csv"))]
         if not drives:
             raise InputError(f"{folder}: no cycle CSV files")
-    routes = {route_of(c) for c in drives}
-    return drives, routes.pop() if len(routes) == 1 else None
+    return drives, training_route(drives)
 
 
 @predict_app.command("fit")
@@ -58,6 +62,9 @@ def fit_command(
     horizon: Annotated[
         int, typer.Option("--horizon", help="Horizon N the decay or the network is fitted over.")
     ] = 10,
+    iterations: Annotated[
+        int, typer.Option("--iterations", help="Full-batch Adam iterations of the nn fit.")
+    ] = FIT_ITERATIONS,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Fit a forecaster on training drives and write its predictor folder."""
@@ -65,15 +72,11 @@ def fit_command(
         raise InputError(f"--kind {kind!r}: not one of {', '.join(FITTED_KINDS)}")
     if horizon < 2:
         raise InputError(f"--horizon {horizon}: must be at least 2")
+    if iterations < 1:
+        raise InputError(f"--iterations {iterations}: must be at least 1")
     check_output_dir(out, force=force)
     cycles, route = _drives(drives)
-    forecaster: MarkovForecaster | DecayForecaster | NeuralForecaster
-    if kind == "markov":
-        forecaster = MarkovForecaster(fit_markov(cycles, route=route))
-    elif kind == "nn":
-        forecaster = fit_neural(cycles, horizon, route=route)
-    else:
-        forecaster = fit_decay(cycles, horizon, route=route)
+    forecaster = fit_forecaster(kind, cycles, horizon, nn_iterations=iterations)
     with atomic_output_dir(out, force=force) as tmp:
         save_predictor(forecaster, tmp)
     typer.echo(f"{kind} predictor fitted on {len(cycles)} drives (route {route}) -> {out / PREDICTOR_FILE}")

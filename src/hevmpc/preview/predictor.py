@@ -12,7 +12,9 @@ The package ships a ``markov`` and an ``nn`` one for the default route (``defaul
 from __future__ import annotations
 
 import json
+import math
 import re
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -30,10 +32,13 @@ from hevmpc.preview.forecasters import (
     MarkovBins,
     MarkovChain,
     MarkovForecaster,
+    fit_decay,
+    fit_markov,
     forecast_drive,
     forecast_rmse_mps,
+    true_future,
 )
-from hevmpc.preview.neural import NeuralForecaster
+from hevmpc.preview.neural import FIT_ITERATIONS, NeuralForecaster, fit_neural
 from hevmpc.vehicle.vehicle import Vehicle
 
 Fitted = DecayForecaster | MarkovForecaster | NeuralForecaster
@@ -51,6 +56,40 @@ def route_of(cycle: Cycle) -> str | None:
     """The route a drive was made on (route drives name it in their source), else None."""
     match = _ROUTE_SOURCE.search(cycle.source)
     return match.group(1) if match else None
+
+
+def training_route(drives: Sequence[Cycle]) -> str | None:
+    """The route the drives share (a fitted forecaster is tied to it), or None."""
+    routes = {route_of(c) for c in drives}
+    return routes.pop() if len(routes) == 1 else None
+
+
+def fit_forecaster(
+    kind: str, drives: Sequence[Cycle], horizon: int = 10, *, nn_iterations: int = FIT_ITERATIONS
+) -> Fitted:
+    """A forecaster of a fitted kind (``FITTED_KINDS``) fitted on the drives, tied to the route
+    they share (``hevmpc predict fit``; the study's preview stage on its trained drives)."""
+    route = training_route(drives)
+    if kind == "markov":
+        return MarkovForecaster(fit_markov(drives, route=route))
+    if kind == "nn":
+        return fit_neural(drives, horizon, route=route, iterations=nn_iterations)
+    if kind == "decay":
+        return fit_decay(drives, horizon, route=route)
+    raise InputError(f"kind {kind!r}: not one of {', '.join(FITTED_KINDS)}")
+
+
+def pooled_rmse_mps(forecaster: Forecaster, cycles: Sequence[Cycle], horizon: int) -> list[float]:
+    """Speed RMSE (m/s) of each horizon element pooled over the drives' steps (steps past a
+    drive's end left out; element 0 is exact), each drive forecast as the simulator does it."""
+    sq = np.zeros(horizon)
+    count = np.zeros(horizon)
+    for cycle in cycles:
+        speed, _ = forecast_drive(forecaster, cycle, horizon, route_known=route_of(cycle) is not None)
+        err = (speed - true_future(cycle, horizon)) ** 2
+        sq += np.nansum(err, axis=0)
+        count += np.isfinite(err).sum(axis=0)
+    return [math.sqrt(s / c) if c else 0.0 for s, c in zip(sq.tolist(), count.tolist(), strict=True)]
 
 
 def predictor_data(forecaster: Fitted) -> dict[str, Any]:

@@ -125,3 +125,33 @@ def fuel_vs_final_soc(
     fig.tight_layout()
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)
+
+
+FORECAST_COLOURS = {
+    "constant": "tab:gray",
+    "decay": "tab:green",
+    "markov": "tab:blue",
+    "markov, sampled": "tab:cyan",
+    "nn": "tab:red",
+}
+
+
+def forecast_rmse(rmse_mps: dict[str, dict[str, list[float]]], title: str, path: Path) -> None:
+    """Forecast quality: speed RMSE by horizon step j, one panel a drive set (``rmse_mps[set][kind]``,
+    element j of each list; j = 0 is exact and left out), one line a forecaster."""
+    sets = list(rmse_mps)
+    fig, axes = plt.subplots(1, len(sets), figsize=(4.2 * len(sets), 3.8), sharey=True, squeeze=False)
+    for ax, drive_set in zip(axes[0], sets, strict=True):
+        for kind, values in rmse_mps[drive_set].items():
+            steps = np.arange(1, len(values))
+            colour = FORECAST_COLOURS.get(kind, "tab:purple")
+            ax.plot(steps, values[1:], "o-", ms=3, lw=1.2, color=colour, label=kind)
+        ax.set_title(drive_set, fontsize=10)
+        ax.set_xlabel("horizon step j (s ahead)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("speed RMSE (m/s)")
+    axes[0][0].legend(loc="upper left", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=_DPI)
+    plt.close(fig)

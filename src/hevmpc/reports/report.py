@@ -48,6 +48,8 @@ CAPTIONS = {
     "each final SOC, the points are the runs (o: the study's strategies, x: ablations). A point's "
     "height above the line at its own SOC is its fair gap; a point below it would be a bug.",
     "fig_fuel_vs_soc_untrained": "Fuel against final SOC on an untrained drive (as above).",
+    "fig_forecast_rmse": "Forecast quality: speed RMSE by horizon step of each forecaster of the preview, "
+    "pooled over the trained and untrained drives and the standard cycles (j = 0 is exact).",
 }
 
 
@@ -248,6 +250,120 @@ def ablation_table(results: list[dict[str, Any]]) -> Table | None:
     )
 
 
+PREVIEW_STRATEGIES = ("nmpc", "dnn")
+"""The strategies the preview table shows on each forecast (the study's preview stage runs them)."""
+NO_PREVIEW_STRATEGY = "aecms"
+"""The strategy set beside them: it reads no preview, so no forecast changes it."""
+_PREVIEW_HEADER = [
+    "set",
+    "strategy",
+    "preview",
+    "runs",
+    "vs DP eq. % (mean)",
+    "vs perfect, pp (mean)",
+    "vs perfect, pp (max)",
+    "J1711 CS",
+    "SOC_f (mean)",
+    "violations",
+    "fallbacks",
+]
+
+
+def _preview_row(
+    drive_set: str,
+    strategy: str,
+    preview: str,
+    runs: list[dict[str, Any]],
+    perfect: dict[str, float | None],
+    rmse: float | None,
+) -> list[Any]:
+    gaps = [g for r in runs if (g := _gap(r)) is not None]
+    # each run against the perfect preview's run of the same strategy on the same drive
+    diffs = [g - p for r in runs if (g := _gap(r)) is not None and (p := perfect.get(r["cycle"])) is not None]
+    return [
+        drive_set,
+        strategy,
+        preview,
+        len(runs),
+        _fmt(float(np.mean(gaps)) if gaps else None, "+.3f"),
+        _fmt(float(np.mean(diffs)) if diffs else None, "+.3f"),
+        _fmt(float(np.max(diffs)) if diffs else None, "+.3f"),
+        f"{sum(bool(r.get('charge_sustaining')) for r in runs)}/{len(runs)}",
+        f"{np.mean([r['soc_final'] for r in runs]):.3f}",
+        sum(r["constraint_violations"] for r in runs),
+        sum(r["fallbacks"] for r in runs),
+        _fmt(rmse, ".2f"),
+    ]
+
+
+def preview_table(
+    results: list[dict[str, Any]],
+    preview_results: list[dict[str, Any]],
+    rmse: dict[str, Any] | None = None,
+) -> Table | None:
+    """The NMPC and the DNN on each forecast of the preview (the preview stage's runs) beside
+    their perfect preview (the study's own runs) and the A-ECMS, per drive set: the mean gap to
+    the DP held to each run's final SOC, its difference to the perfect preview's on the same
+    drive in points, J1711, violations and fallbacks, and the forecast's speed RMSE at the
+    horizon's last step (``rmse``: the preview stage's ``rmse.json``)."""
+    if not preview_results:
+        return None
+    mains = main_runs(results)
+    horizon = int(rmse["horizon"]) if rmse else None
+    by_kind = rmse.get("rmse_mps", {}) if rmse else {}
+    kinds = list(dict.fromkeys(str(r["preview"]) for r in preview_results))
+    rows: list[list[Any]] = []
+    for drive_set in SET_ORDER:
+        for strategy in PREVIEW_STRATEGIES:
+            own = [r for r in mains if r["set"] == drive_set and r["strategy"] == strategy]
+            perfect = {r["cycle"]: _gap(r) for r in own}
+            forecast = [r for r in preview_results if r["set"] == drive_set and r["strategy"] == strategy]
+            if not forecast:
+                continue
+            if own:
+                rows.append(_preview_row(drive_set, strategy, "perfect", own, perfect, 0.0))
+            for kind in kinds:
+                runs = [r for r in forecast if r["preview"] == kind]
+                values = by_kind.get(drive_set, {}).get(kind)
+                if runs:
+                    rmse_last = float(values[-1]) if values else None
+                    rows.append(_preview_row(drive_set, strategy, kind, runs, perfect, rmse_last))
+        beside = [r for r in mains if r["set"] == drive_set and r["strategy"] == NO_PREVIEW_STRATEGY]
+        if beside and any(row[0] == drive_set for row in rows):
+            row = _preview_row(drive_set, NO_PREVIEW_STRATEGY, "none (reads no preview)", beside, {}, None)
+            rows.append(row)
+    step = f"j={horizon - 1}" if horizon else "last step"
+    return Table(
+        "Preview: the NMPC and the DNN on a forecast instead of the true future",
+        [*_PREVIEW_HEADER, f"speed RMSE m/s ({step})"],
+        rows,
+        "perfect: the study's own runs (the cycle's true next N steps, the paper's Eq. 4); the others: a "
+        "causal forecast of the preview from the speeds seen so far (docs/preview.md; markov, nn and decay "
+        "fitted on the study's trained drives), the plant driving the true cycle. vs perfect: the run's gap "
+        "to the DP at its own final SOC minus the perfect-preview run's on the same drive, in percentage "
+        "points. The A-ECMS reads no preview: the same runs under any forecast. Speed RMSE: the forecast's, "
+        "pooled over the set's steps, at the horizon's last step.",
+    )
+
+
+def forecast_rmse_table(rmse: dict[str, Any]) -> Table:
+    """The forecasts' speed RMSE by horizon step on each drive set (the preview stage's
+    ``rmse.json``; the figure's numbers)."""
+    horizon = int(rmse["horizon"])
+    rows = [
+        [drive_set, kind, *(f"{x:.2f}" for x in values[1:])]
+        for drive_set, by_kind in rmse["rmse_mps"].items()
+        for kind, values in by_kind.items()
+    ]
+    return Table(
+        "Forecast quality: speed RMSE (m/s) by horizon step",
+        ["set", "forecaster", *(f"j={j}" for j in range(1, horizon))],
+        rows,
+        "Pooled over each set's steps; j = 0 (the current step) is exact. The fitted forecasters are "
+        "fitted on the trained drives: in-sample there.",
+    )
+
+
 def timing_table(results: list[dict[str, Any]], pil: dict[str, Any] | None) -> Table:
     """Table III: decision time per strategy (host), with the PIL target's beside it."""
     rows = []
@@ -433,9 +549,13 @@ def build_report(
     fronts: dict[str, tuple[str, np.ndarray, np.ndarray]] | None = None,
     quick: bool = False,
     vehicle: Vehicle | None = None,
+    preview_results: list[dict[str, Any]] | None = None,
+    preview_rmse: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``index.html`` and ``report.md`` (and the PNGs) into ``report_dir``. ``fronts`` maps
-    a drive set to (drive, final SOCs, DP fuel kg at each) for the fuel-against-final-SOC figure."""
+    a drive set to (drive, final SOCs, DP fuel kg at each) for the fuel-against-final-SOC figure;
+    ``preview_results`` and ``preview_rmse`` are the preview stage's runs and forecast RMSE
+    (``preview_table``, ``forecast_rmse_table``, the forecast-quality figure)."""
     report_dir.mkdir(parents=True, exist_ok=True)
     all_results = results
     results = main_runs(results)
@@ -492,10 +612,18 @@ def build_report(
         )
         soc_figures.append(path)
     pngs = soc_figures + pngs
+    if preview_rmse and preview_rmse.get("rmse_mps"):
+        path = report_dir / "fig_forecast_rmse.png"
+        figures.forecast_rmse(
+            preview_rmse["rmse_mps"], f"Forecast quality (N = {preview_rmse['horizon']})", path
+        )
+        pngs.append(path)
 
     tables = [
         headline_table(all_results),
         *[t for t in (ablation_table(all_results),) if t is not None],
+        *[t for t in (preview_table(all_results, preview_results or [], preview_rmse),) if t is not None],
+        *([forecast_rmse_table(preview_rmse)] if preview_rmse and preview_rmse.get("rmse_mps") else []),
         results_table(all_results),
         timing_table(all_results, pil),
         paper_comparison(all_results),
