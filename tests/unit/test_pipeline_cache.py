@@ -135,7 +135,7 @@ def test_the_full_hybrid_study_ships_and_refuses_the_paper_lambda(tmp_path):
     """``--config full_hybrid`` is the default study on the full vehicle; the averaged-drive lambda
     is the paper operation's DP and is refused there, naming the key."""
     full = load_study("full_hybrid")
-    assert full.vehicle == "full" and full.dp.lambda_method == "costate" and not full.pil.enabled
+    assert full.vehicle == "full" and full.dp.lambda_method == "costate" and full.pil.enabled
     assert full.drives == load_study().drives and full.collect == load_study().collect
     from importlib import resources
 
