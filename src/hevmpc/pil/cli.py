@@ -110,7 +110,8 @@ def format_report(report: dict) -> str:
     """A small table: per strategy, time and instructions on the target, host time, agreement."""
     emulated = " (emulated)" if report["emulated"] else ""
     lines = [
-        f"PIL on {report['target']}{emulated}, cycle {report['cycle']}, {report['steps']} steps",
+        f"PIL on {report['target']}{emulated}, {report.get('operation', 'paper')} operation, cycle "
+        f"{report['cycle']}, {report['steps']} steps",
         # two spaces before every column: a wide value never runs into its neighbour
         f"{'strategy':<9}  {'status':<8}  {'target us min/mean/max':>28}  {'instructions min/mean/max':>28}"
         f"  {'host us mean':>12}  same as host / python",
@@ -122,4 +123,6 @@ def format_report(report: dict) -> str:
             f"{_range(s, 'instructions', '.6g'):>28}"
             f"  {host:>12}  {s['matches_host']} / {s['matches_python']}"
         )
+    for name, why in report.get("not_ported", {}).items():
+        lines.append(f"{name:<9}  not run: {why}")
     return "\n".join(lines)
