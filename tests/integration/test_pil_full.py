@@ -22,7 +22,7 @@ from hevmpc.pil.process import ControllerProcess
 from hevmpc.pil.run import truncate
 from hevmpc.policies.base import Observation, Preview
 from hevmpc.policies.features import paper_features
-from hevmpc.policies.network import random_network
+from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural_full import FullNeuralPolicy
 from hevmpc.sim.simulator import preview_windows
 from hevmpc.vehicle.plant import Plant
@@ -126,12 +126,28 @@ def full_observations(vehicle, cycle_name: str, soc: float, on_time_s: float, ho
         )
 
 
+def with_distance_guard(folder, threshold: float):
+    """The policy folder's split network with a Mahalanobis detector (unit precision in the
+    normalised space) that flags steps within the box."""
+    split = Network.load(folder)
+    n = split.n_inputs
+    info = {**split.info, "ood": {"method": "mahalanobis", "threshold": threshold}}
+    guarded = type(split)(
+        **{**split.__dict__, "ood_mean": np.zeros(n), "ood_precision": np.eye(n), "info": info}
+    )
+    guarded.save(folder)
+    return folder
+
+
 @needs_gcc
-@pytest.mark.parametrize("name", ["rule", "dnn"])
-def test_full_ports_equal_the_python_policies(name, full, full_dir, tmp_path) -> None:
+@pytest.mark.parametrize(("name", "ood"), [("rule", "box"), ("dnn", "box"), ("dnn", "mahalanobis")])
+def test_full_ports_equal_the_python_policies(name, ood, full, full_dir, tmp_path) -> None:
     """On WLTC 3 from the lower to the upper SOC bound, the engine off, just started, within and
     past the minimum on-time: the same u (1e-9), engine state and fallback, step after step."""
-    ctrl = controller(name, full, full_dir)
+    folder = full_dir
+    if ood == "mahalanobis":
+        folder = with_distance_guard(shutil.copytree(full_dir, tmp_path / "guarded"), threshold=6.0)
+    ctrl = controller(name, full, folder)
     built = toolchain.build(
         toolchain.toolchain("host"), ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources
     )
@@ -167,6 +183,7 @@ def test_full_ports_equal_the_python_policies(name, full, full_dir, tmp_path) ->
     if name == "dnn":  # the safety layer moved splits and forced modes, the guard fell back
         assert isinstance(python, FullNeuralPolicy)
         assert python.split.projections > 0 and python.mode_overrides > 0 and python.fallbacks > 0
+        assert (python.split.fallbacks_by_cause["distance"] > 0) == (ood == "mahalanobis")
 
 
 @pytest.fixture(scope="module")
