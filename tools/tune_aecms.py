@@ -42,6 +42,7 @@ reference cycle, as in the paper's operation) at the SOC it started from (``--ec
     .venv/bin/python tools/tune_aecms.py --vehicle full [--rule | --ecms]
     .venv/bin/python tools/tune_aecms.py --vehicle full --evaluate   # docs/strategies.md's table
     .venv/bin/python tools/tune_aecms.py --vehicle full --sweep      # the DP's start-cost sweep
+    .venv/bin/python tools/tune_aecms.py --vehicle full --strategy-sweep  # ECMS's and A-ECMS's
 """
 
 from __future__ import annotations
@@ -374,13 +375,22 @@ def evaluate(vehicle: Vehicle) -> None:
 
 FULL_DP_TARGETS = (0.57, 0.60, 0.63)
 FULL_NEC_LIMIT_PCT = 1.0
-"""Full operation: J1711's own 1 % on every trained drive (no grid point held 0.5 % on all six:
-engine runs charge in blocks, so a drive's end falls at a random phase of the SOC swing)."""
+"""The full rule: J1711's own 1 % on every trained drive (engine runs charge in blocks, so a
+drive's end falls at a random phase of the SOC swing)."""
+FULL_AECMS_NEC_LIMIT_PCT = NEC_TUNING_LIMIT_PCT
+"""The full A-ECMS: the paper tuning's half of J1711 on every trained drive, the margin for the
+drives the tuning never saw (before the stop hysteresis no grid point held it and the limit was
+1 %; tuned to 1 %, the law ended UDDS at NEC -1.4 %)."""
 FULL_COARSE_S0 = (2.4, 2.8, 3.2)
-FULL_COARSE_KP = (10.0, 20.0)
+FULL_COARSE_KP = (5.0, 10.0, 20.0)
 FULL_COARSE_KI = (0.005,)
-FULL_START_SHARES = (0.2, 0.5, 1.0)
-"""``start_fuel_share``: the minimum on-time's share, a half, all of a start's fuel."""
+FULL_START_SHARES = (0.2, 0.5)
+"""``start_fuel_share``: the minimum on-time's share and a half of a start's fuel (all of it was
+the worst share of the earlier grid at every point)."""
+FULL_STOP_RESTART_SHARES = (0.0, 0.1, 0.2)
+"""``stop_restart_share``: no stop hysteresis, a tenth and a fifth of a start's fuel."""
+FULL_BRAKING_IDLE_SHARES = (0.5, 1.0)
+"""``braking_idle_share``: half of and the whole break-even idle."""
 FULL_COMPASS_MIN_S0_STEP = 0.05
 """One round of compass steps (s0 0.05, kp x 2^0.5, ki 0.003) around the best grid point."""
 FULL_RULE_GRID: dict[str, tuple[Any, ...]] = {
@@ -440,7 +450,7 @@ class FullTuner(Tuner):
         fuel, excess, necs = drive_score(
             self.vehicle, self.drives, self.dp, AecmsPolicy(self.vehicle, self.settings(c))
         )
-        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= FULL_NEC_LIMIT_PCT
+        feasible = math.isfinite(excess) and max(abs(n) for n in necs) <= FULL_AECMS_NEC_LIMIT_PCT
         score = Score(c, fuel, excess if math.isfinite(excess) else math.inf, necs, feasible)
         self.scores[c] = score
         print(
@@ -473,10 +483,12 @@ def tune_full(vehicle: Vehicle, what: str) -> None:
         return
     shipped = default_settings().aecms
     found: list[tuple[Score, FullTuner]] = []
-    for share in FULL_START_SHARES:
-        full = shipped.full.model_copy(update={"start_fuel_share": share})
+    shares = itertools.product(FULL_START_SHARES, FULL_STOP_RESTART_SHARES, FULL_BRAKING_IDLE_SHARES)
+    for share, restart, idle in shares:
+        update = {"start_fuel_share": share, "stop_restart_share": restart, "braking_idle_share": idle}
+        full = shipped.full.model_copy(update=update)
         tuner = FullTuner(vehicle, drives, shipped.model_copy(update={"full": full}), dp)
-        print(f"start_fuel_share = {share}")
+        print(f"start_fuel_share = {share}, stop_restart_share = {restart}, braking_idle_share = {idle}")
         score = tuner.grid(
             Candidate(s0, kp, ki)
             for s0, kp, ki in itertools.product(FULL_COARSE_S0, FULL_COARSE_KP, FULL_COARSE_KI)
@@ -486,8 +498,10 @@ def tune_full(vehicle: Vehicle, what: str) -> None:
     if not found:
         sys.exit("no coarse-grid point meets the constraints")
     coarse, tuner = min(found, key=lambda f: f[0].excess_kg)
+    f = tuner.base.full
     print(
-        f"coarse grid: start_fuel_share = {tuner.base.full.start_fuel_share} "
+        f"coarse grid: start_fuel_share = {f.start_fuel_share}, stop_restart_share = "
+        f"{f.stop_restart_share}, braking_idle_share = {f.braking_idle_share} "
         f"({time.perf_counter() - t0:.0f} s)"
     )
     report(coarse, names)
@@ -542,31 +556,51 @@ def tune_ecms_full(vehicle: Vehicle) -> None:
     print(f"[ecms.full] s0 = {0.5 * (lo + hi):.4f} ends {cycle.name} at SOC_ref from SOC_ref")
 
 
-FULL_EVALUATION_CYCLES = ("udds", "wltc3", "route-trained-01", "route-untrained-01")
+FULL_SWEEP_CYCLES = ("udds", "wltc3", "route-trained-01", "route-untrained-01")
 FULL_STRATEGIES = ("rule", "ecms", "aecms", "dp")
 START_COST_FACTORS = (0.5, 1.0, 2.0, 4.0)
 
 
 def evaluate_full(vehicle: Vehicle) -> None:
-    """Rule, ECMS, A-ECMS and DP in full operation from SOC 0.6, each against the DP at its own
-    final SOC (``hevmpc.dp.reference``, as ``simulate --dp-reference``)."""
+    """Rule, ECMS, A-ECMS and DP in full operation from SOC 0.6 on the trained drives (for the
+    record), the untrained drives and the standard cycles, each against the DP at its own final
+    SOC (``hevmpc.dp.reference``, as ``simulate --dp-reference``), with the mean gap per set."""
+    sets = {
+        "trained (tuning set)": trained_drive_names(),
+        "untrained": untrained_drive_names(),
+        "standard": list(STANDARD_CYCLE_NAMES),
+    }
     print(
         f"{'cycle':20} {'strategy':8} {'fuel g':>8} {'L/100km':>7} {'SOC end':>8} {'NEC %':>7} "
         f"{'vs DP %':>8} {'starts':>6} {'st/km':>6} {'on s':>6} {'viol':>4}"
     )
-    for name in FULL_EVALUATION_CYCLES:
-        cycle = resolve_cycle(name)
+    for label, names in sets.items():
+        gaps: dict[str, list[float]] = {strategy: [] for strategy in FULL_STRATEGIES}
+        necs: dict[str, list[float]] = {strategy: [] for strategy in FULL_STRATEGIES}
+        per_km: dict[str, list[float]] = {strategy: [] for strategy in FULL_STRATEGIES}
+        for name in names:
+            cycle = resolve_cycle(name)
+            for strategy in FULL_STRATEGIES:
+                options: dict[str, object] = {"cycle": cycle, "soc0": SOC_START} if strategy == "dp" else {}
+                t = simulate(cycle, make_policy(strategy, vehicle, **options), soc0=SOC_START)
+                s = t.summary()
+                ref = dp_reference(vehicle, cycle, t.soc_initial, t.soc_final)
+                gap = math.nan if ref is None else 100.0 * (t.fuel_kg / ref.fuel_kg - 1.0)
+                gaps[strategy].append(gap)
+                necs[strategy].append(float(s["nec_pct"]))
+                per_km[strategy].append(float(s["engine_starts_per_km"]))
+                print(
+                    f"{name:20} {strategy:8} {t.fuel_kg * 1e3:8.1f} {s['fuel_l_per_100km']:7.2f} "
+                    f"{t.soc_final:8.4f} {s['nec_pct']:+7.2f} {gap:+8.2f} {s['engine_starts']:6d} "
+                    f"{s['engine_starts_per_km']:6.2f} {s['engine_on_s']:6.0f} "
+                    f"{s['constraint_violations'] + s['overrides']:4d}",
+                    flush=True,
+                )
         for strategy in FULL_STRATEGIES:
-            options: dict[str, object] = {"cycle": cycle, "soc0": SOC_START} if strategy == "dp" else {}
-            t = simulate(cycle, make_policy(strategy, vehicle, **options), soc0=SOC_START)
-            s = t.summary()
-            ref = dp_reference(vehicle, cycle, t.soc_initial, t.soc_final)
-            gap = math.nan if ref is None else 100.0 * (t.fuel_kg / ref.fuel_kg - 1.0)
             print(
-                f"{name:20} {strategy:8} {t.fuel_kg * 1e3:8.1f} {s['fuel_l_per_100km']:7.2f} "
-                f"{t.soc_final:8.4f} {s['nec_pct']:+7.2f} {gap:+8.2f} {s['engine_starts']:6d} "
-                f"{s['engine_starts_per_km']:6.2f} {s['engine_on_s']:6.0f} "
-                f"{s['constraint_violations'] + s['overrides']:4d}",
+                f"  {label}, {strategy}: mean vs DP {np.mean(gaps[strategy]):+.2f} % "
+                f"(max {np.max(gaps[strategy]):+.2f}), NEC [{min(necs[strategy]):+.2f}, "
+                f"{max(necs[strategy]):+.2f}] %, mean starts/km {np.mean(per_km[strategy]):.2f}",
                 flush=True,
             )
 
@@ -578,7 +612,7 @@ def start_cost_sweep(vehicle: Vehicle) -> None:
     print(
         f"{'cycle':20} {'factor':>6} {'start g':>7} {'fuel g':>8} {'SOC end':>8} {'starts':>6} {'st/km':>6}"
     )
-    for name in FULL_EVALUATION_CYCLES:
+    for name in FULL_SWEEP_CYCLES:
         cycle = resolve_cycle(name)
         for factor in START_COST_FACTORS:
             swept = vehicle.with_params({"operation.engine_start_fuel_g": factor * grams})
@@ -591,6 +625,43 @@ def start_cost_sweep(vehicle: Vehicle) -> None:
             )
 
 
+def strategy_start_cost_sweep(vehicle: Vehicle) -> None:
+    """ECMS and A-ECMS deciding as if a start cost ``engine_start_fuel_g`` x 0.5, 1, 2, 4 (each
+    built on the swept vehicle, their shares and laws unchanged), driven on the real vehicle
+    (the real start fuel) on the six trained drives from SOC 0.6: starts per km and the total
+    fuel in excess of the DP at each run's own final SOC (``FullDpFuelTable``)."""
+    names = trained_drive_names()
+    drives = {name: resolve_cycle(name) for name in names}
+    dp = FullDpFuelTable(vehicle, drives)
+    km = sum(float(np.sum(c.speed_mps)) * vehicle.sample_time_s for c in drives.values()) / 1e3
+    grams = vehicle.params.operation.engine_start_fuel_g
+    print(f"strategies' start-cost sweep on {', '.join(names)} ({km:.1f} km), from SOC 0.6:")
+    print(
+        f"{'strategy':8} {'factor':>6} {'starts':>6} {'st/km':>6} {'fuel g':>8} {'excess g':>8} "
+        f"{'vs DP %':>7} {'NEC %':>13}"
+    )
+    for strategy in ("ecms", "aecms"):
+        for factor in START_COST_FACTORS:
+            swept = vehicle.with_params({"operation.engine_start_fuel_g": factor * grams})
+            policy = make_policy(strategy, swept)
+            fuel = excess = 0.0
+            starts = 0
+            necs = []
+            for name, cycle in drives.items():
+                t = simulate(cycle, policy, soc0=SOC_START, vehicle=vehicle)
+                s = t.summary()
+                fuel += t.fuel_kg
+                excess += t.fuel_kg - dp(name, t.soc_final)
+                starts += int(s["engine_starts"])
+                necs.append(float(s["nec_pct"]))
+            print(
+                f"{strategy:8} {factor:6.1f} {starts:6d} {starts / km:6.2f} {fuel * 1e3:8.1f} "
+                f"{excess * 1e3:8.1f} {100.0 * excess / (fuel - excess):+7.2f} "
+                f"[{min(necs):+.2f}, {max(necs):+.2f}]",
+                flush=True,
+            )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped values")
@@ -599,8 +670,14 @@ def main(argv: list[str] | None = None) -> None:
     group.add_argument("--rule", action="store_true", help="full: tune [rule.full] instead")
     group.add_argument("--ecms", action="store_true", help="full: tune [ecms.full]'s s0 instead")
     group.add_argument("--sweep", action="store_true", help="full: the DP's start-cost sweep")
+    group.add_argument(
+        "--strategy-sweep", action="store_true", help="full: ECMS's and A-ECMS's start-cost sweep"
+    )
     args = parser.parse_args(argv)
     if args.vehicle == "full":
+        if args.strategy_sweep:
+            strategy_start_cost_sweep(resolve_vehicle("full"))
+            return
         if args.evaluate or args.sweep:
             (start_cost_sweep if args.sweep else evaluate_full)(resolve_vehicle("full"))
             return

@@ -15,8 +15,10 @@ step's SOC and demand, never the preview. s0, kp and ki were tuned once on the t
 drives (``tools/tune_aecms.py``), never on the drive being evaluated.
 
 In full-hybrid operation the minimisation is ECMS's full one (engine off or on, u > 1, the start
-cost, the minimum on-time; ``hevmpc.policies.ecms``) and the law's numbers are ``[aecms.full]``,
-tuned for it on the same trained drives (``tools/tune_aecms.py --vehicle full``).
+cost, the stop hysteresis, the braking idle, the minimum on-time; ``hevmpc.policies.ecms``: each
+reads this step's observation and the strategy's own past steps only) and the law's numbers and
+shares are ``[aecms.full]``, tuned for it on the same trained drives (``tools/tune_aecms.py
+--vehicle full``).
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class AecmsPolicy(EcmsPolicy):
                 reference_cycle=", ".join(a.full.tuning_drives),
                 engine_torque_points=a.full.engine_torque_points,
                 start_fuel_share=a.full.start_fuel_share,
+                stop_restart_share=a.full.stop_restart_share,
+                braking_idle_share=a.full.braking_idle_share,
             ),
         )
         super().__init__(vehicle, ecms)

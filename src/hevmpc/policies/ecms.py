@@ -26,11 +26,18 @@ step of the run a start commits the engine to, which starts it too often on stop
 the share is a calibration (docs/strategies.md, "Full operation"). The minimum on-time is the plant's
 own rule: while ``Plant.may_stop`` forbids a stop (``Observation.engine_on_time_s``), engine off
 is no candidate, and in braking the engine is asked to stay on (declutched, idling). Once it may
-stop, a running engine idles on through a braking phase until its idle fuel would reach a
-start's (the break-even rule of stopping under an unknown stop length, ``engine_start_fuel_g``
-over the idle fuel rate: 10 s for the default engine), then stops; a stop of the car stops it.
-Measured on route-trained-01 / 02 this cut the A-ECMS's starts from 41 / 44 to 30 and its gap to
-the DP from 11.8 / 12.6 % to 8.5 / 7.4 % before retuning. The full operation minimises on the component maps.
+stop, a running engine idles on through a braking phase for ``braking_idle_share`` of the time its
+idle fuel takes to reach a start's (1: the break-even rule of stopping under an unknown stop
+length, ``engine_start_fuel_g`` over the idle fuel rate, 10 s for the default engine), then
+stops; a stop of the car stops it. Measured on route-trained-01 / 02 the break-even idle cut the
+A-ECMS's starts from 41 / 44 to 30 and its gap to the DP from 11.8 / 12.6 % to 8.5 / 7.4 % before
+retuning. In traction a running engine stops with hysteresis (``stop_restart_share``): only once
+what engine off would have saved against the best engine-on candidate, summed over consecutive
+traction steps in which it was the cheaper, reaches that share of a start's fuel (a step in which
+engine on is the cheaper, or engine off is no candidate, starts the sum afresh). With share 0 it
+stops whenever one step favours engine off, which on a noisy demand (a light step between heavy
+ones) stops it for 1-3 s and pays a restart each time. The full operation minimises on the
+component maps; the shares are calibrations (docs/strategies.md, "Full operation").
 """
 
 from __future__ import annotations
@@ -136,13 +143,20 @@ class EcmsPolicy(Policy):
                 )
             f = self.settings.full
             self._full = FullCandidates(vehicle, f.engine_torque_points, f.start_fuel_share)
-            self._break_even_s = self._full.break_even_idle_s
+            self._braking_idle_limit_s = f.braking_idle_share * self._full.break_even_idle_s
+            """How long a running engine idles through a braking phase before it stops, s."""
+            self._stop_restart_g = f.stop_restart_share * self._full.start_fuel_g
+            """Stop hysteresis: the summed saving at which a running engine stops, g."""
         self._braking_idle_s = 0.0
         """Idling in the current braking phase since the engine could have stopped, s."""
+        self._stop_saving_g = 0.0
+        """What engine off would have saved over the running engine's consecutive traction
+        steps in which it was the cheaper (full operation), g."""
 
     def reset(self) -> None:
-        """Forget the braking phase's idling (full operation)."""
+        """Forget the braking phase's idling and the stop hysteresis's saving (full operation)."""
         self._braking_idle_s = 0.0
+        self._stop_saving_g = 0.0
 
     def equivalence_factor(self, soc: float) -> float:
         """s at this SOC: s0 + kp (SOC_ref - SOC), ``[ecms.full]``'s in full operation."""
@@ -194,7 +208,7 @@ class EcmsPolicy(Policy):
             decision = c.braking(obs)
             if obs.moving and obs.engine_on_time_s > 0.0 and decision.engine_on is False:
                 self._braking_idle_s += self._dt
-                if self._braking_idle_s <= self._break_even_s + TIME_TOLERANCE_S:
+                if self._braking_idle_s <= self._braking_idle_limit_s + TIME_TOLERANCE_S:
                     return _ENGINE_KEPT_ON
             return decision
         self._braking_idle_s = 0.0
@@ -205,14 +219,22 @@ class EcmsPolicy(Policy):
         te, fuel_gps, power, ok = c.engine_on(obs)
         if not ok.any():
             return Decision(1.0, fallback=True, engine_on=True)
-        start_g = c.start_share * c.start_fuel_g if obs.engine_on_time_s <= 0.0 else 0.0
+        running = obs.engine_on_time_s > 0.0
+        start_g = 0.0 if running else c.start_share * c.start_fuel_g
         cost = fuel_gps * self._dt + start_g - price * (c.soc_next(obs.soc, power) - obs.soc)
         cost = np.where(ok, cost, np.inf)
         i = int(np.argmin(cost))
-        if off_ok:
-            off_cost = -price * (float(c.soc_next(obs.soc, np.array([off_power]))[0]) - obs.soc)
-            if off_cost <= cost[i]:
-                return _ENGINE_OFF
+        if not off_ok:  # off is no candidate: a stop would force a restart, or may not be yet
+            self._stop_saving_g = 0.0
+            return Decision(float(te[i] / td), engine_on=True)
+        off_cost = -price * (float(c.soc_next(obs.soc, np.array([off_power]))[0]) - obs.soc)
+        saving = float(cost[i]) - off_cost  # what engine off saves in this step, g
+        # stop hysteresis: a running engine stops once engine off's savings over consecutive
+        # traction steps reach the share of a restart (share 0: whenever this step favours off)
+        self._stop_saving_g = self._stop_saving_g + saving if running and saving >= 0.0 else 0.0
+        if saving >= 0.0 and (not running or self._stop_saving_g >= self._stop_restart_g):
+            self._stop_saving_g = 0.0
+            return _ENGINE_OFF
         return Decision(float(te[i] / td), engine_on=True)
 
     def describe(self) -> dict[str, object]:

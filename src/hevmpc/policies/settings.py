@@ -100,6 +100,15 @@ class EcmsFullSettings(_Frozen):
     """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
     start_fuel_share: StartFuelShare
     """Share of a start's fuel that an engine-on candidate pays while the engine is off."""
+    stop_restart_share: Fraction
+    """Stop hysteresis: a running engine stops in traction only once what engine off would have
+    saved against the best engine-on candidate, summed over consecutive traction steps in which
+    it was the cheaper, reaches this share of a start's fuel (the restart a stop is likely to
+    cause); 0 stops it whenever one step's cost favours engine off."""
+    braking_idle_share: NonNegative
+    """Share of the break-even idle (a start's fuel over the idle fuel rate, 10 s) a running
+    engine idles through a braking phase before it stops; 0 stops it once the minimum on-time
+    allows."""
 
 
 class EcmsSettings(_Frozen):
@@ -159,6 +168,12 @@ class AecmsFullSettings(_PiLaw):
     """Candidate engine torques from max(0, Td - Tm_max) to min(Te_max, Td + T_gen)."""
     start_fuel_share: StartFuelShare
     """Share of a start's fuel that an engine-on candidate pays while the engine is off."""
+    stop_restart_share: Fraction
+    """Stop hysteresis, as ``[ecms.full]``'s: the share of a start's fuel that engine off's
+    summed savings over consecutive traction steps must reach before a running engine stops."""
+    braking_idle_share: NonNegative
+    """As ``[ecms.full]``'s: share of the break-even idle a running engine idles through a
+    braking phase before it stops."""
 
 
 class AecmsSettings(_PiLaw):
