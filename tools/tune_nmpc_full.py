@@ -29,12 +29,12 @@ SOC_START = 0.6
 TRAINED = [f"route-trained-0{i}" for i in range(1, 7)]
 
 
-def run(job: tuple[str, float, float, float]) -> tuple[str, float, float, float, float, float, int]:
-    """(drive, gain, soc0, memory s) -> (drive, gain, fuel kg, SOC final, NEC %, gap %, starts)."""
-    name, gain, soc0, memory = job
+def run(job: tuple[str, float, float]) -> tuple[str, float, float, float, float, float, int]:
+    """(drive, gain, soc0) -> (drive, gain, fuel kg, SOC final, NEC %, gap %, starts)."""
+    name, gain, soc0 = job
     vehicle = resolve_vehicle("full")
     base = default_nmpc_settings()
-    full = base.full.model_copy(update={"lambda_integral_gain": gain, "lambda_integral_memory_s": memory})
+    full = base.full.model_copy(update={"lambda_integral_gain": gain})
     settings = base.model_copy(update={"full": full})
     cycle = resolve_cycle(name)
     nmpc = NmpcPolicy(vehicle, settings=settings, equivalence_factor=vehicle_lambda(vehicle))
@@ -53,10 +53,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--gains", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0, 4.0])
     parser.add_argument("--drives", nargs="+", default=TRAINED)
     parser.add_argument("--soc0", type=float, default=SOC_START)
-    parser.add_argument("--memory-s", type=float, default=0.0, help="the integral's forgetting, s")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
-    jobs = [(d, g, args.soc0, args.memory_s) for g in args.gains for d in args.drives]
+    jobs = [(d, g, args.soc0) for g in args.gains for d in args.drives]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run, jobs))
     print("| gain | drive | fuel g | SOC_f | NEC % | vs DP eq. % | starts |")

@@ -260,10 +260,7 @@ class NmpcPolicy(Policy):
         limit = f.lambda_offset_limit_g
         if (term >= limit and error > 0) or (term <= -limit and error < 0):
             return
-        dt = self.problem.sample_time_s
-        if f.lambda_integral_memory_s > 0.0:
-            self._soc_integral_s *= math.exp(-dt / f.lambda_integral_memory_s)
-        self._soc_integral_s += error * dt
+        self._soc_integral_s += error * self.problem.sample_time_s
 
     def _step_full(self, obs: Observation, search: ScheduleSearch) -> NmpcStep:
         """``step`` in full operation: the cheapest engine-state schedule and its plan."""

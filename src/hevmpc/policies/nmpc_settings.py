@@ -123,10 +123,6 @@ class FullOperationSettings(_Frozen):
     lambda(SOC), in its screening and its NLP (0: none). A drive whose power demand differs from
     the route lambda was fitted on drifts with lambda(SOC)'s restoring slope alone; the integral
     moves lambda onto the drive's own, as the A-ECMS's PI law does with its factor."""
-    lambda_integral_memory_s: float = Field(ge=0)
-    """Time constant of the integral's forgetting, s (0: none, the plain integral): each step the
-    integral decays by exp(-dt / memory) before the step's error adds, so a drain early in a
-    drive does not hold lambda up through a later highway phase that charges by itself."""
     lambda_offset_limit_g: float = Field(ge=0)
     """The integral term's bound, g per unit SOC (either sign); the integral holds while the
     term sits at it and the SOC error would push it further (anti-windup)."""
