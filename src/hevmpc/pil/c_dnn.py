@@ -17,12 +17,12 @@ The decision equals the Python policy's to rounding: the export evaluates the ne
 A full-operation policy folder (``policies.neural_full``) becomes ``c/pil_strategy_dnn_full.c``
 around both exported networks (``hevmpc_mode.c`` and ``hevmpc_policy.c``, ``hevmpc export
 --format c``'s files): standstill and braking (the break-even idle, the one double of state),
-each network's features with the engine-on time clamped, the mode network's box and the split's
-guards (the full rule as the fallback), the mode's thresholds, the feasibility of engine off and
-the engine-on split on the plant's rules (``c_full``). ``pil_dnn_full_data.h`` holds the
-policy's own constants (``FullNeuralPolicy.mode_input_bounds``, ``engine_time_clamps``,
-``start_at``, ``stop_below``, ``break_even_idle_s``, the split's ``input_bounds`` and
-``distance_guard``).
+each network's features with the engine-on time clamped, the mode network's box, the mode's
+thresholds, the feasibility of engine off and, with the engine on, the split's guards (the full
+rule as the fallback of either guard) and the engine-on split on the plant's rules (``c_full``).
+``pil_dnn_full_data.h`` holds the policy's own constants
+(``FullNeuralPolicy.mode_input_bounds``, ``engine_time_clamps``, ``start_at``, ``stop_below``,
+``break_even_idle_s``, the split's ``input_bounds`` and ``distance_guard``).
 """
 
 from __future__ import annotations
