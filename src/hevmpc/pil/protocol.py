@@ -24,6 +24,23 @@ from numpy.typing import NDArray
 
 from hevmpc.policies.base import Observation
 
+# the observation's layout (SCALARS, PREVIEW_FIELDS, preview_offset) and the decision's codes
+# (ENGINE_NAMES, SOURCES) are shared with the policies' in-process C
+from hevmpc.policies.c_sources import ENGINE_NAMES, PREVIEW_FIELDS, SCALARS, SOURCES, preview_offset
+
+__all__ = [
+    "ENGINE_NAMES",
+    "ENGINE_STATES",
+    "PREVIEW_FIELDS",
+    "REASONS",
+    "REPLY_FIELDS",
+    "SCALARS",
+    "SOURCES",
+    "Layout",
+    "header_text",
+    "preview_offset",
+]
+
 FloatArray = NDArray[np.float64]
 
 MAGIC = 20240509.0
@@ -38,34 +55,6 @@ CMD_STEP_WITH_STATE = 3
 
 STATUS_OK = 0
 STATUS_UNKNOWN_COMMAND = 1
-
-SCALARS: tuple[str, ...] = (
-    "step",
-    "soc",
-    "speed_mps",
-    "accel_mps2",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-    "engine_on_time_s",
-)
-"""``Observation`` attributes, in message order (``moving`` as 0.0 or 1.0)."""
-
-PREVIEW_FIELDS: tuple[str, ...] = (
-    "accel_mps2",
-    "speed_mps",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "motor_max_generator_torque_nm",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-)
-"""``Preview`` fields, each N doubles, in message order."""
 
 REPLY_FIELDS: tuple[str, ...] = (
     "status",
@@ -83,23 +72,8 @@ REPLY_FIELDS: tuple[str, ...] = (
 ENGINE_STATES: tuple[bool | None, ...] = (None, True, False)
 """The reply's ``engine`` code -> ``Decision.engine_on``: 0 as the operation implies (every paper
 controller), 1 on, 2 off (full operation)."""
-ENGINE_NAMES = ("plant", "on", "off")
-"""The same codes as C names (``PIL_ENGINE_PLANT``, ...)."""
-
-SOURCES: dict[str, tuple[str, ...]] = {
-    "rule": ("rule", "idle"),
-    "dnn": ("network", "rule", "idle"),
-    "nmpc": ("nmpc", "shifted-plan", "rule"),
-}
-"""What decided a step, by the reply's ``source`` code."""
-
 REASONS: tuple[str, ...] = ("ok", "non-finite-input", "not-converged", "non-finite", "out-of-bounds")
 """Why the NMPC fell back, by the reply's ``reason`` code (the Python policy's statuses)."""
-
-
-def preview_offset(field: str, index: int, horizon: int) -> int:
-    """Position of preview element ``index`` of ``field`` in the observation."""
-    return len(SCALARS) + PREVIEW_FIELDS.index(field) * horizon + index
 
 
 @dataclass(frozen=True)

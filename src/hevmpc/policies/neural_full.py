@@ -26,10 +26,18 @@ take the motor's power there, moved to the nearest admissible engine torque on a
 outside either network's training ranges (the split network's guard, box or distance) hand the
 step to the full-operation rule, counted as in the paper mode. Each forced mode is counted
 (``mode_overrides``).
+
+Back ends (``backend=``, else ``$HEVMPC_DNN_BACKEND``, else ``"auto"``, as ``NeuralPolicy``'s):
+``"numpy"`` runs the steps above in Python and NumPy; ``"c"`` in one call a step into the PIL's
+port of this policy, compiled in-process (``hevmpc.policies.neural_full_compiled``: the same
+decisions, the same counts); ``"auto"`` is C where it builds, NumPy otherwise. ``describe()``
+says which runs, and why.
 """
 
 from __future__ import annotations
 
+import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +47,21 @@ from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.ecms import FullCandidates
 from hevmpc.policies.features import FeatureExtractor
 from hevmpc.policies.network import Network
-from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.neural import BACKEND_ENV, BACKENDS, NeuralPolicy
+from hevmpc.policies.neural_full_compiled import (
+    BRAKING,
+    KEPT_ON,
+    OFF,
+    ON,
+    OUTCOME_MASK,
+    OVERRIDE,
+    PROJECTION,
+    STANDSTILL,
+    STATE_BYTES,
+    TAKE_OVER,
+    CompiledFullStep,
+    load_full_compiled,
+)
 from hevmpc.policies.rule import RulePolicy
 from hevmpc.vehicle.plant import TIME_TOLERANCE_S
 from hevmpc.vehicle.vehicle import Vehicle
@@ -69,6 +91,7 @@ _STANDSTILL = Decision(0.0, engine_on=False)
 _BRAKING = Decision(0.0)
 _KEPT_ON = Decision(0.0, engine_on=True)
 _OFF = Decision(0.0, engine_on=False)
+_OUTCOMES = {STANDSTILL: _STANDSTILL, BRAKING: _BRAKING, KEPT_ON: _KEPT_ON, OFF: _OFF}
 
 
 def is_full_policy(policy_dir: str | Path) -> bool:
@@ -89,6 +112,7 @@ class FullNeuralPolicy(Policy):
         ood_margin: float | None = None,
         allow_other_vehicle: bool = False,
         ood: str | None = None,
+        backend: str | None = None,
     ) -> None:
         super().__init__(vehicle)
         if vehicle.params.operation.mode != "full":
@@ -121,6 +145,7 @@ class FullNeuralPolicy(Policy):
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
         self._mode_time = self._time_clamp(self.mode)
+        self._build_backend(backend)
         self.reset()
 
     @staticmethod
@@ -158,16 +183,56 @@ class FullNeuralPolicy(Policy):
         """The previewed steps either network reads."""
         return max(self.split.preview_steps, self._mode_features.preview_length, 1)
 
+    def _build_backend(self, backend: str | None) -> None:
+        requested = backend or os.environ.get(BACKEND_ENV) or "auto"
+        if requested not in BACKENDS:
+            raise InputError(f"backend {requested!r}: one of {', '.join(BACKENDS)}")
+        self.backend_requested = requested
+        self._step: CompiledFullStep | None = None
+        self.backend = "numpy"
+        """The back end in use: ``"c"`` or ``"numpy"``."""
+        self.compiled = "not requested"
+        """Where the compiled step came from (``cache:PATH``, ``built:PATH``) or why there is none."""
+        if requested == "numpy":
+            return
+        step, self.compiled = load_full_compiled(self)
+        if step is None:
+            if requested == "c":
+                raise InputError(f"backend 'c' unavailable ({self.compiled}); use backend 'numpy' or 'auto'")
+            return
+        self.backend = "c"
+        self._step = step
+
+    def __getstate__(self) -> dict[str, object]:
+        """Pickles without the compiled step (an extension module another process cannot import
+        by name); unpickling loads it again (from the cache)."""
+        state = self.__dict__.copy()
+        state["_step"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """Restore the state and the back end as requested."""
+        self.__dict__.update(state)
+        self._build_backend(self.backend_requested)
+
     def reset(self) -> None:
         """Zero the counts of a drive."""
         self.split.reset()
         self._braking_idle_s = 0.0
+        self._c_state = bytearray(STATE_BYTES)
+        """The compiled step's state: its braking idle, an ``ON`` step's split."""
         self.mode_overrides = 0
         """Traction steps whose engine state the safety layer changed from the network's."""
         self.fallbacks = 0
 
     def decide(self, obs: Observation) -> Decision:
         """The mode network's engine state and the split network's u, made feasible."""
+        step = self._step
+        if step is not None:
+            result = step.decide(obs, self._c_state)
+            if result.__class__ is float:
+                return Decision(result, engine_on=True)  # type: ignore[arg-type]
+            return self._compiled_outcome(obs, result)  # type: ignore[arg-type]
         if not obs.moving:
             return _STANDSTILL
         if obs.demand_torque_nm <= 0.0:
@@ -179,11 +244,7 @@ class FullNeuralPolicy(Policy):
                     return _KEPT_ON
             return _BRAKING
         self._braking_idle_s = 0.0
-        x = self.split.features(obs, self.split._x)
-        xm = self._mode_features(obs, self._mode_x)
-        for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
-            if i >= 0:
-                vec[i] = min(max(vec[i], lo), hi)
+        x, xm = self._features(obs)
         # each network's guard where its output is used: the mode's on every traction step, the
         # split's (trained on engine-on samples only, so narrower) only when the engine is on
         if not bool(((self._mode_lo <= xm) & (xm <= self._mode_hi)).all()):
@@ -203,6 +264,34 @@ class FullNeuralPolicy(Policy):
         out = self.split.network_u0(x)
         u = out / obs.demand_torque_nm if self._torque_target else out
         return Decision(self._safe_split(u, obs), engine_on=True)
+
+    def _features(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """The split network's and the mode network's inputs, the engine-on time clamped."""
+        x = self.split.features(obs, self.split._x)
+        xm = self._mode_features(obs, self._mode_x)
+        for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
+            if i >= 0:
+                vec[i] = min(max(vec[i], lo), hi)
+        return x, xm
+
+    def _compiled_outcome(self, obs: Observation, result: int) -> Decision:
+        """The decision of a compiled step that is not a plain network split: its counts, then a
+        fixed decision, the split it left in the state, or the rule (the guard's cause as the NumPy
+        path finds it)."""
+        if result & OVERRIDE:
+            self.mode_overrides += 1
+        if result & PROJECTION:
+            self.split.projections += 1
+        outcome = result & OUTCOME_MASK
+        if outcome == ON:
+            return Decision(struct.unpack_from("d", self._c_state, 8)[0], engine_on=True)
+        if outcome != TAKE_OVER:
+            return _OUTCOMES[outcome]
+        x, xm = self._features(obs)
+        if not bool(((self._mode_lo <= xm) & (xm <= self._mode_hi)).all()):
+            return self._take_over(obs, "box")
+        # the split's guard refused it: its box, else its distance (the C's only other test)
+        return self._take_over(obs, self.split.ood_cause(x) or "distance")
 
     def _take_over(self, obs: Observation, cause: str) -> Decision:
         """The full rule decides this step (an input outside a network's guard), counted."""
@@ -238,6 +327,9 @@ class FullNeuralPolicy(Policy):
             },
             "out_of_range_fallbacks": self.fallbacks,
             "mode_overrides": self.mode_overrides,
+            "backend": self.backend,
+            "backend_requested": self.backend_requested,
+            "compiled": self.compiled,
         }
 
 

@@ -2,7 +2,10 @@
  * hevmpc.policies.neural_full.FullNeuralPolicy around the two exported networks (hevmpc_mode.c,
  * the engine-state score; hevmpc_policy.c, the split); its constants are pil_dnn_full_data.h, the
  * plant's rules pil_full.c, its fallback the full rule (pil_rule_full.c).
- * State: the idling of the current braking phase (s), one double. */
+ * State: the idling of the current braking phase (s), one double.
+ * PIL_DNN_FULL_COUNT(mode_override) and PIL_DNN_FULL_COUNT(projection) mark the steps the Python
+ * policy counts (mode_overrides, projections): nothing in the PIL, counted by the policy's
+ * in-process build (hevmpc.policies.neural_full_compiled), which defines the macro. */
 #include <math.h>
 
 #include "hevmpc_mode.h"
@@ -11,6 +14,10 @@
 #include "pil_dnn_full_data.h"
 #include "pil_full.h"
 #include "pil_rule_full.h"
+
+#ifndef PIL_DNN_FULL_COUNT
+#define PIL_DNN_FULL_COUNT(event) ((void)0)
+#endif
 
 static double braking_idle_s;
 
@@ -70,6 +77,7 @@ static double safe_split(double u, const pil_obs *obs)
     motor = pil_full_battery_power(td - want, obs->motor_speed_radps);
     pil_full_power_bounds(obs->soc, &p_lo, &p_hi);
     if ((p_lo <= motor && motor <= p_hi) || admissible == 0) return want / td;
+    PIL_DNN_FULL_COUNT(projection);
     for (i = 0; i < PIL_DNN_FULL_POINTS; ++i) {
         double gap;
         if (!ok[i]) continue;
@@ -128,7 +136,10 @@ void pil_controller_step(const pil_obs *obs, pil_decision *decision)
     hevmpc_mode_eval(xm, mode);
     score = mode[0];
     on = obs->engine_on_time_s > 0.0 ? score >= PIL_DNN_FULL_STOP_BELOW : score >= PIL_DNN_FULL_START_AT;
-    if (!on && !pil_full_engine_off_ok(obs)) on = 1; /* the motor alone cannot, or the minimum on-time */
+    if (!on && !pil_full_engine_off_ok(obs)) { /* the motor alone cannot, or the minimum on-time */
+        on = 1;
+        PIL_DNN_FULL_COUNT(mode_override);
+    }
     if (!on) {
         request(decision, 0.0, PIL_ENGINE_OFF, PIL_SOURCE_NETWORK);
         return;
