@@ -95,7 +95,8 @@ def check(expected: Decision, got: Decision, obs: Observation) -> float:
     return gap
 
 
-def counts(policy: FullNeuralPolicy) -> dict[str, object]:
+def counts(policy: FullNeuralPolicy) -> dict[str, int]:
+    """The policy's counts as ``describe()`` reports them."""
     d = policy.describe()
     keys = (
         "out_of_range_fallbacks",
@@ -104,7 +105,7 @@ def counts(policy: FullNeuralPolicy) -> dict[str, object]:
         "mode_overrides",
         "safety_projections",
     )
-    return {k: d[k] for k in keys}
+    return {k: int(d[k]) for k in keys}  # type: ignore[call-overload]
 
 
 @pytest.mark.parametrize(
