@@ -27,14 +27,27 @@ Per call on prepared inputs, median over the traction steps of WLTC class 3b at 
 Goals (issue 14): decide with the compiled path at most 3 us (median) and at least 100x faster
 than the NMPC in the same run.
 
+Full operation (``--operation full``, issue 16): ``FullNeuralPolicy`` on the full-operation
+vehicle (``--vehicle``, default ``full``), its mode and split networks random over a trained
+policy's input ranges (the default full-operation features, 33 inputs; ``--hidden``) or a trained
+full-operation folder (``--policy DIR``), closed loop as above for ``dnn numpy`` and ``dnn c``
+(``FullNeuralPolicy(backend="c")``: the PIL's port of the policy compiled in-process,
+``hevmpc.policies.neural_full_compiled``), with the largest |u| difference and the steps whose
+engine state or fallback differ between the two runs (0 expected), and ``decide`` per call on the
+traction steps of WLTC class 3b (SOC 0.6, the engine on for 30 s). Measured on the host, one run
+each (commit a049292, 2 cores shared, load average about 4; the median of a shared machine
+varies by some 20 %): docs/learn.md, "Full operation".
+
     .venv/bin/python benchmarks/bench_inference.py [--hidden 25,25,15] [--features all|paper]
         [--policy DIR] [--cycle udds] [--nmpc-solvers sqp] [--repeats 5]
+    .venv/bin/python benchmarks/bench_inference.py --operation full [--policy DIR] [--cycle udds]
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import statistics
 import subprocess
 import tempfile
@@ -44,15 +57,18 @@ from pathlib import Path
 import numpy as np
 
 from hevmpc.cycles.standard import standard_cycle
+from hevmpc.data.collect import default_features
 from hevmpc.export.c_code import write_c
 from hevmpc.export.parity import CPolicy, compile_c, random_inputs
 from hevmpc.policies.base import Observation, Policy, Preview
 from hevmpc.policies.features import paper_features
 from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural import NeuralPolicy
+from hevmpc.policies.neural_full import MODE_DIR, SPLIT_TARGET, FullNeuralPolicy
 from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.sim.simulator import preview_windows, simulate
 from hevmpc.vehicle.plant import Plant
+from hevmpc.vehicle.registry import resolve_vehicle
 from hevmpc.vehicle.vehicle import Vehicle
 
 HORIZON = 10
@@ -109,10 +125,10 @@ def closed_loop_us(policy: Policy, cycle_name: str, horizon: int) -> tuple[float
     )
 
 
-def observations(vehicle: Vehicle, soc: float) -> list[Observation]:
+def observations(vehicle: Vehicle, soc: float, horizon: int = HORIZON) -> list[Observation]:
     demand = vehicle.demand(standard_cycle("wltc3"))
     drive = Plant(vehicle).prepare(demand)
-    windows = preview_windows(demand, HORIZON)
+    windows = preview_windows(demand, horizon)
     obs = []
     for k in range(demand.n_steps):
         if drive.moving[k] and drive.td[k] > 0:
@@ -148,8 +164,85 @@ def per_call_us(function, items, repeats: int) -> float:
     return statistics.median(medians)
 
 
+def full_policy(folder: Path, vehicle: Vehicle, hidden: tuple[int, ...]) -> Path:
+    """A full-operation policy folder: random split (engine torque, Nm) and mode networks over
+    input ranges like a trained policy's (timing does not depend on the weights' values)."""
+    names = default_features(HORIZON, full=True)
+    span = {"soc": (0.4, 0.8), "speed_mps": (0.0, 30.0), "engine_on_time_s": (0.0, 60.0)}
+    prefix = {"accel": (-2.0, 2.0), "demand_torque": (-150.0, 250.0), "speed": (0.0, 30.0)}
+    ranges = np.array([span.get(n) or prefix[n.rsplit("_", 1)[0]] for n in names])
+    rng = np.random.default_rng(0)
+    made_for = {"vehicle": {"name": vehicle.params.name, "content_sha256": vehicle.content_hash}}
+    split = random_network(names, HORIZON, hidden, ranges, rng, {**made_for, "split_target": SPLIT_TARGET})
+    split = type(split)(
+        **{**split.__dict__, "y_center": np.full(HORIZON, 60.0), "y_gain": np.full(HORIZON, 0.02)}
+    )
+    mode = random_network(names, HORIZON, hidden, ranges, rng, made_for)
+    mode = type(mode)(**{**mode.__dict__, "y_center": np.full(HORIZON, 0.8)})
+    split.save(folder)
+    (folder / MODE_DIR).mkdir()
+    mode.save(folder / MODE_DIR)
+    return folder
+
+
+def full_observations(vehicle: Vehicle, soc: float, on_time_s: float, horizon: int) -> list[Observation]:
+    """The traction steps of WLTC 3b as the simulator builds them, at one SOC and engine-on time."""
+    return [dataclasses.replace(o, engine_on_time_s=on_time_s) for o in observations(vehicle, soc, horizon)]
+
+
+def main_full(args: argparse.Namespace) -> None:
+    """``--operation full``: FullNeuralPolicy in NumPy and in C, closed loop and per call."""
+    vehicle = resolve_vehicle(args.vehicle or "full")
+    with tempfile.TemporaryDirectory() as tmp:
+        hidden = tuple(int(n) for n in args.hidden.split(","))
+        policy_dir = args.policy or full_policy(Path(tmp), vehicle, hidden)
+        policy = FullNeuralPolicy(vehicle, policy_dir, backend="numpy")
+        compiled = FullNeuralPolicy(vehicle, policy_dir, backend="c")
+        horizon = policy.preview_steps
+        runs, counts = {}, {}
+        for name, p in (("dnn numpy", policy), ("dnn c", compiled)):
+            runs[name] = simulate(standard_cycle(args.cycle), p, soc0=0.6, horizon=horizon).to_dataframe()
+            d = p.describe()
+            counts[name] = tuple(
+                d[k] for k in ("mode_overrides", "safety_projections", "out_of_range_fallbacks")
+            )
+        obs = full_observations(vehicle, 0.6, 30.0, horizon)
+        decide_us = per_call_us(policy.decide, obs, args.repeats)
+        decide_c_us = per_call_us(compiled.decide, obs, args.repeats)
+    a, b = runs["dnn numpy"], runs["dnn c"]
+    du = float(np.max(np.abs(a["u"].to_numpy() - b["u"].to_numpy())))
+    differ = int(((a["engine_on"] != b["engine_on"]) | (a["fallback"] != b["fallback"])).sum())
+    origin = "random weights" if args.policy is None else str(args.policy)
+    print(
+        f"full operation ({vehicle.params.name}): split {policy.split.network.hidden_layers}, mode "
+        f"{policy.mode.hidden_layers}, {policy.split.network.n_inputs} inputs ({origin}); "
+        f"compiled step: {compiled.compiled}"
+    )
+    print(f"closed loop, {args.cycle} from SOC 0.6 (compute_us median, us):  all steps  traction  fallbacks")
+    medians = {}
+    for name, frame in runs.items():
+        traction = frame[(frame["demand_torque_nm"] > 0) & (frame["speed_mps"] > 0)]
+        medians[name] = (float(frame["compute_us"].median()), float(traction["compute_us"].median()))
+        fallbacks = int(frame["fallback"].sum())
+        print(f"  {name:24s} {medians[name][0]:10.2f} {medians[name][1]:9.2f} {fallbacks:10d}")
+    print(
+        f"  numpy / c: {medians['dnn numpy'][0] / medians['dnn c'][0]:.1f}x (all steps), "
+        f"{medians['dnn numpy'][1] / medians['dnn c'][1]:.1f}x (traction)"
+    )
+    print(f"  numpy vs c: max |du| {du:.3g}, steps with another engine state or fallback {differ}")
+    for name, (overrides, projections, fallbacks) in counts.items():
+        print(f"  {name}: mode overrides {overrides}, projections {projections}, fallbacks {fallbacks}")
+    print(f"per call, {len(obs)} traction steps of wltc3, engine on for 30 s (median, us):")
+    print(f"  FullNeuralPolicy.decide, numpy {decide_us:8.2f}")
+    print(f"  FullNeuralPolicy.decide, c     {decide_c_us:8.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--operation", choices=("paper", "full"), default="paper")
+    parser.add_argument(
+        "--vehicle", default=None, help="full operation: a vehicle name or file (default full)"
+    )
     parser.add_argument("--hidden", default="25,25,15")
     parser.add_argument("--features", choices=("all", "paper"), default="all")
     parser.add_argument("--policy", type=Path, default=None, help="a trained policy folder instead")
@@ -157,6 +250,9 @@ def main() -> None:
     parser.add_argument("--nmpc-solvers", default="sqp", help="comma-separated: sqp, sqp-c, ipopt, ...")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    if args.operation == "full":
+        main_full(args)
+        return
     vehicle = Vehicle.default()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
