@@ -230,8 +230,8 @@ def main_full(args: argparse.Namespace) -> None:
         f"{medians['dnn numpy'][1] / medians['dnn c'][1]:.1f}x (traction)"
     )
     print(f"  numpy vs c: max |du| {du:.3g}, steps with another engine state or fallback {differ}")
-    for name, (overrides, projections, fallbacks) in counts.items():
-        print(f"  {name}: mode overrides {overrides}, projections {projections}, fallbacks {fallbacks}")
+    for name, (overrides, projections, taken) in counts.items():
+        print(f"  {name}: mode overrides {overrides}, projections {projections}, fallbacks {taken}")
     print(f"per call, {len(obs)} traction steps of wltc3, engine on for 30 s (median, us):")
     print(f"  FullNeuralPolicy.decide, numpy {decide_us:8.2f}")
     print(f"  FullNeuralPolicy.decide, c     {decide_c_us:8.2f}")

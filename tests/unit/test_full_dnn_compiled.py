@@ -188,6 +188,7 @@ def test_backend_choice_fallback_and_pickling(full, folders, tmp_path, monkeypat
     numpy_policy, c_policy = pair(full, folder)
     with pytest.raises(InputError, match="backend 'fortran': one of auto, numpy, c"):
         FullNeuralPolicy(full, folder, backend="fortran")
+    assert c_policy._step is not None and c_policy._step.decisions_in_c
     again = pickle.loads(pickle.dumps(c_policy))
     assert again.backend == "c" and again.compiled.startswith("cache:")
     obs = [o for o in full_observations(full, "udds", 0.6, 4.0, c_policy.preview_steps, every=3) if o.moving]

@@ -95,6 +95,75 @@ class CompiledGuards:
     model: ControlModel
 
 
+DECISION_C = r"""/* set by decisions(): the Decision type, its slots' descriptors and a template's values (u's
+ * replaced); while unset, decide returns the split as a float */
+#define MAX_SLOTS 8
+static PyTypeObject *decision_type;
+static PyObject *decision_slots[MAX_SLOTS];
+static PyObject *decision_values[MAX_SLOTS];
+static Py_ssize_t decision_n_slots, decision_u_slot;
+
+/* The Decision of split u: the template's values but u, set slot by slot as the frozen
+ * dataclass's own __init__ does (object.__setattr__), without its Python frame. */
+static PyObject *new_decision(double u)
+{
+    PyObject *decision, *value;
+    Py_ssize_t i;
+    value = PyFloat_FromDouble(u);
+    if (value == NULL || decision_type == NULL) return value;
+    decision = decision_type->tp_alloc(decision_type, 0);
+    if (decision == NULL) goto fail;
+    for (i = 0; i < decision_n_slots; ++i) {
+        PyObject *slot = decision_slots[i];
+        PyObject *field = i == decision_u_slot ? value : decision_values[i];
+        if (Py_TYPE(slot)->tp_descr_set(slot, decision, field) != 0) {
+            Py_DECREF(decision);
+            goto fail;
+        }
+    }
+    Py_DECREF(value);
+    return decision;
+fail:
+    Py_DECREF(value);
+    return NULL;
+}
+
+/* decisions(type, slots, values, u_slot): decide returns instances of type from now on */
+static PyObject *step_decisions(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_ssize_t i, n;
+    (void)self;
+    if (nargs != 4 || !PyType_Check(args[0]) || !PyTuple_Check(args[1]) || !PyTuple_Check(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "decisions(type, slots, values, u_slot)");
+        return NULL;
+    }
+    n = PyTuple_GET_SIZE(args[1]);
+    if (n > MAX_SLOTS || PyTuple_GET_SIZE(args[2]) != n) {
+        PyErr_SetString(PyExc_ValueError, "decisions: one value per slot, at most 8");
+        return NULL;
+    }
+    for (i = 0; i < n; ++i) {
+        if (Py_TYPE(PyTuple_GET_ITEM(args[1], i))->tp_descr_set == NULL) {
+            PyErr_SetString(PyExc_TypeError, "decisions: a slot is not a settable descriptor");
+            return NULL;
+        }
+    }
+    decision_u_slot = PyLong_AsSsize_t(args[3]);
+    if (decision_u_slot == -1 && PyErr_Occurred()) return NULL;
+    for (i = 0; i < n; ++i) {
+        Py_XSETREF(decision_slots[i], Py_NewRef(PyTuple_GET_ITEM(args[1], i)));
+        Py_XSETREF(decision_values[i], Py_NewRef(PyTuple_GET_ITEM(args[2], i)));
+    }
+    decision_n_slots = n;
+    Py_XSETREF(decision_type, (PyTypeObject *)Py_NewRef(args[0]));
+    Py_RETURN_NONE;
+}
+"""
+"""The C that makes ``Decision`` objects in an extension (``decisions(type, slots, values,
+u_slot)`` hands it the type, its slots' descriptors and a template's values; ``new_decision(u)``
+then makes one with u replaced), shared by the compiled DNN-MPC steps."""
+
+
 def generate_source(network: Network, guards: CompiledGuards, module_name: str) -> str:
     """The extension module's C: the network, the guards, the safety layer and the entry points."""
     sources = guards.features.sources
@@ -117,6 +186,7 @@ def generate_source(network: Network, guards: CompiledGuards, module_name: str) 
     names = "\n".join(f" *   x[{i:2d}] = {name}" for i, name in enumerate(guards.features.names))
     return _TEMPLATE.format(
         module=module_name,
+        decision_code=DECISION_C,
         python_h=str(python_header()),
         python=f"{sys.version.split()[0]} {sysconfig.get_config_var('SOABI')}",
         idle=IDLE,
@@ -177,12 +247,13 @@ class CompiledStep:
     ``__post_init__``: its ``__init__`` only sets the fields, which the C does, 0.4 us less)."""
 
 
-def _decisions_in_c(module: ModuleType) -> bool:
-    """Hand the extension ``Decision``'s slots and a template's values, if it can make them."""
+def _decisions_in_c(module: ModuleType, template: Decision | None = None) -> bool:
+    """Hand the extension ``Decision``'s slots and ``template``'s values (default ``Decision(0.0)``;
+    its u is replaced), if it can make them (``DECISION_C``)."""
     slots = getattr(Decision, "__slots__", None)
     if not slots or hasattr(Decision, "__post_init__") or "u" not in slots:
         return False
-    template = Decision(0.0)
+    template = Decision(0.0) if template is None else template
     descriptors = tuple(Decision.__dict__[name] for name in slots)
     module.decisions(Decision, descriptors, tuple(getattr(template, n) for n in slots), slots.index("u"))
     return True
@@ -295,70 +366,7 @@ static PyObject *field_keys[N_FIELDS + 1];
 static PyObject *key_moving;
 static PyObject *key_preview;
 
-/* set by decisions(): the Decision type, its slots' descriptors and a template's values (u's
- * replaced); while unset, decide returns the split as a float */
-#define MAX_SLOTS 8
-static PyTypeObject *decision_type;
-static PyObject *decision_slots[MAX_SLOTS];
-static PyObject *decision_values[MAX_SLOTS];
-static Py_ssize_t decision_n_slots, decision_u_slot;
-
-/* The Decision of split u: the template's values but u, set slot by slot as the frozen
- * dataclass's own __init__ does (object.__setattr__), without its Python frame. */
-static PyObject *new_decision(double u)
-{{
-    PyObject *decision, *value;
-    Py_ssize_t i;
-    value = PyFloat_FromDouble(u);
-    if (value == NULL || decision_type == NULL) return value;
-    decision = decision_type->tp_alloc(decision_type, 0);
-    if (decision == NULL) goto fail;
-    for (i = 0; i < decision_n_slots; ++i) {{
-        PyObject *slot = decision_slots[i];
-        PyObject *field = i == decision_u_slot ? value : decision_values[i];
-        if (Py_TYPE(slot)->tp_descr_set(slot, decision, field) != 0) {{
-            Py_DECREF(decision);
-            goto fail;
-        }}
-    }}
-    Py_DECREF(value);
-    return decision;
-fail:
-    Py_DECREF(value);
-    return NULL;
-}}
-
-/* decisions(type, slots, values, u_slot): decide returns instances of type from now on */
-static PyObject *step_decisions(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{{
-    Py_ssize_t i, n;
-    (void)self;
-    if (nargs != 4 || !PyType_Check(args[0]) || !PyTuple_Check(args[1]) || !PyTuple_Check(args[2])) {{
-        PyErr_SetString(PyExc_TypeError, "decisions(type, slots, values, u_slot)");
-        return NULL;
-    }}
-    n = PyTuple_GET_SIZE(args[1]);
-    if (n > MAX_SLOTS || PyTuple_GET_SIZE(args[2]) != n) {{
-        PyErr_SetString(PyExc_ValueError, "decisions: one value per slot, at most 8");
-        return NULL;
-    }}
-    for (i = 0; i < n; ++i) {{
-        if (Py_TYPE(PyTuple_GET_ITEM(args[1], i))->tp_descr_set == NULL) {{
-            PyErr_SetString(PyExc_TypeError, "decisions: a slot is not a settable descriptor");
-            return NULL;
-        }}
-    }}
-    decision_u_slot = PyLong_AsSsize_t(args[3]);
-    if (decision_u_slot == -1 && PyErr_Occurred()) return NULL;
-    for (i = 0; i < n; ++i) {{
-        Py_XSETREF(decision_slots[i], Py_NewRef(PyTuple_GET_ITEM(args[1], i)));
-        Py_XSETREF(decision_values[i], Py_NewRef(PyTuple_GET_ITEM(args[2], i)));
-    }}
-    decision_n_slots = n;
-    Py_XSETREF(decision_type, (PyTypeObject *)Py_NewRef(args[0]));
-    Py_RETURN_NONE;
-}}
-
+{decision_code}
 static double py_max(double a, double b) {{ return b > a ? b : a; }}
 static double py_min(double a, double b) {{ return b < a ? b : a; }}
 

@@ -230,6 +230,8 @@ class FullNeuralPolicy(Policy):
         step = self._step
         if step is not None:
             result = step.decide(obs, self._c_state)
+            if result.__class__ is Decision:
+                return result  # type: ignore[return-value]
             if result.__class__ is float:
                 return Decision(result, engine_on=True)  # type: ignore[arg-type]
             return self._compiled_outcome(obs, result)  # type: ignore[arg-type]

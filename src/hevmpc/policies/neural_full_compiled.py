@@ -8,11 +8,13 @@ constants of ``hevmpc.policies.c_sources`` (the files ``hevmpc pil`` builds, byt
 ``pil_protocol.h``). Only the glue is generated here: this build's ``pil_protocol.h`` (the
 observation's struct, the decision's codes and the counting hooks the port marks) and the
 extension module, which reads the ``Observation`` into the ``pil_obs`` struct (its scalars by
-attribute, the preview rows the C reads, float64 or bool, by the buffer protocol), loads the
+attribute, on traction steps the preview rows the C reads, float64 or bool, by the buffer
+protocol: the port decides standstill and braking before it reads the preview), loads the
 caller's state (the braking idle, so that any number of policies share one library), steps, and
 returns:
 
-- a float, the split of an engine-on step the networks decided with nothing counted (most steps);
+- the ``Decision`` of an engine-on step the networks decided with nothing counted (most steps;
+  made in C as the paper path makes it, ``neural_compiled.DECISION_C``; else its split, a float);
 - else an int: the outcome (``STANDSTILL``, ``BRAKING``, ``KEPT_ON``, ``OFF``, ``TAKE_OVER``, or
   ``ON`` with its split in the state buffer) plus the flags ``OVERRIDE`` (the safety layer forced
   the engine on) and ``PROJECTION`` (the split was moved to an admissible engine torque).
@@ -43,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hevmpc.policies.base import Decision
 from hevmpc.policies.c_sources import (
     CONTROLLER_HEADER,
     DNN_FULL_STATE_DOUBLES,
@@ -54,7 +57,13 @@ from hevmpc.policies.c_sources import (
     static_source,
 )
 from hevmpc.policies.features import FeatureExtractor
-from hevmpc.policies.neural_compiled import MODULE_PREFIX, _load_module, python_header
+from hevmpc.policies.neural_compiled import (
+    DECISION_C,
+    MODULE_PREFIX,
+    _decisions_in_c,
+    _load_module,
+    python_header,
+)
 
 if TYPE_CHECKING:
     from hevmpc.policies.neural_full import FullNeuralPolicy
@@ -127,6 +136,7 @@ def module_text(module_name: str, fields: tuple[str, ...]) -> str:
     """The extension module's C: the observation (its preview ``fields``) read into ``pil_obs``,
     the step, the outcome."""
     return _TEMPLATE.format(
+        decision_code=DECISION_C,
         field_read=", ".join("1" if field in fields else "0" for field in PREVIEW_FIELDS),
         module=module_name,
         python_h=str(python_header()),
@@ -136,6 +146,8 @@ def module_text(module_name: str, fields: tuple[str, ...]) -> str:
         scalar_names=", ".join(f'"{name}"' for name in SCALARS),
         field_names=", ".join(f'"{name}"' for name in PREVIEW_FIELDS),
         state_doubles=DNN_FULL_STATE_DOUBLES,
+        s_moving=SCALARS.index("moving"),
+        s_demand=SCALARS.index("demand_torque_nm"),
         state_bytes=STATE_BYTES,
         standstill=STANDSTILL,
         braking=BRAKING,
@@ -210,10 +222,12 @@ class CompiledFullStep:
     """The loaded extension: ``decide(obs, state)``, ``state`` a bytearray of ``STATE_BYTES``
     (zeros at the start of a drive), the caller's own."""
 
-    decide: Callable[[Any, bytearray], float | int]
+    decide: Callable[[Any, bytearray], Decision | float | int]
     path: Path
     origin: str
     """``cache:PATH`` or ``built:PATH``."""
+    decisions_in_c: bool
+    """Whether ``decide`` makes a plain step's ``Decision`` itself (else it returns the split)."""
 
 
 def load_full_compiled(policy: FullNeuralPolicy) -> tuple[CompiledFullStep | None, str]:
@@ -234,7 +248,8 @@ def load_full_compiled(policy: FullNeuralPolicy) -> tuple[CompiledFullStep | Non
         path = build_files(files, folder)
         module = _load_module(name, path)
         origin = f"{'cache' if cached else 'built'}:{path}"
-        return CompiledFullStep(module.decide, path, origin), origin
+        in_c = _decisions_in_c(module, Decision(0.0, engine_on=True))
+        return CompiledFullStep(module.decide, path, origin, in_c), origin
     except (CompileError, OSError, ImportError, subprocess.SubprocessError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         return None, f"{type(exc).__name__}: {first}"
@@ -252,6 +267,8 @@ _TEMPLATE = r"""/* {module}: hevmpc's full-operation DNN-MPC step in-process
 #define N_SCALARS {n_scalars}
 #define N_FIELDS {n_fields}
 #define STATE_BYTES {state_bytes}
+#define S_MOVING {s_moving}
+#define S_DEMAND {s_demand}
 
 long long hevmpc_dnn_full_counts[2];
 
@@ -263,8 +280,8 @@ static PyObject *scalar_keys[N_SCALARS];
 static PyObject *field_keys[N_FIELDS];
 static PyObject *key_preview;
 
-/* the Observation into pil_obs: the scalars in order, then each read preview row's first PIL_HORIZON
- * elements (a 1-D float64 array of at least that many) */
+/* the Observation into pil_obs: the scalars in order, then, on a traction step, each read preview
+ * row's first PIL_HORIZON elements (a 1-D float64 array of at least that many) */
 static int read_obs(PyObject *obs, pil_obs *o)
 {{
     double *raw = (double *)o;
@@ -278,6 +295,11 @@ static int read_obs(PyObject *obs, pil_obs *o)
         raw[i] = PyFloat_AsDouble(value);
         Py_DECREF(value);
         if (raw[i] == -1.0 && PyErr_Occurred()) return -1;
+    }}
+    if (!(raw[S_MOVING] != 0.0) || raw[S_DEMAND] <= 0.0) {{
+        /* standstill or braking: the port decides before it reads the preview */
+        memset(raw + N_SCALARS, 0, (size_t)N_FIELDS * PIL_HORIZON * sizeof(double));
+        return 0;
     }}
     preview = PyObject_GetAttr(obs, key_preview);
     if (preview == NULL) return -1;
@@ -318,8 +340,10 @@ fail:
     return -1;
 }}
 
-/* decide(obs, state): the split of a plain engine-on network step (a float), else the outcome
- * plus the flags (an int); state: the port's state, then an ON step's split */
+{decision_code}
+/* decide(obs, state): the Decision of a plain engine-on network step (its split as a float while
+ * decisions() was not called), else the outcome plus the flags (an int); state: the port's state,
+ * then an ON step's split */
 static PyObject *step_decide(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {{
     pil_obs obs;
@@ -350,7 +374,7 @@ static PyObject *step_decide(PyObject *self, PyObject *const *args, Py_ssize_t n
         outcome = {off};
     }} else if (flags == 0) {{
         memcpy(buffer, state, sizeof state);
-        return PyFloat_FromDouble(decision.u);
+        return new_decision(decision.u);
     }} else {{
         outcome = {on};
         state[{state_doubles}] = decision.u;
@@ -360,6 +384,8 @@ static PyObject *step_decide(PyObject *self, PyObject *const *args, Py_ssize_t n
 }}
 
 static PyMethodDef methods[] = {{
+    {{"decisions", (PyCFunction)(void (*)(void))step_decisions, METH_FASTCALL,
+      "decisions(type, slots, values, u_slot)"}},
     {{"decide", (PyCFunction)(void (*)(void))step_decide, METH_FASTCALL, "decide(obs, state)"}},
     {{NULL, NULL, 0, NULL}}
 }};
