@@ -35,8 +35,14 @@ full-operation folder (``--policy DIR``), closed loop as above for ``dnn numpy``
 ``hevmpc.policies.neural_full_compiled``), with the largest |u| difference and the steps whose
 engine state or fallback differ between the two runs (0 expected), and ``decide`` per call on the
 traction steps of WLTC class 3b (SOC 0.6, the engine on for 30 s). Measured on the host, one run
-each (commit a049292, 2 cores shared, load average about 4; the median of a shared machine
-varies by some 20 %): docs/learn.md, "Full operation".
+each (commit 6785c21, 2 cores shared with other work, load average 5.5-6.0; docs/learn.md, "Full
+operation", "Compiled in-process"), UDDS ``compute_us`` median, all / traction steps:
+
+- a trained policy of a ``full_hybrid`` study run (33 inputs, {10,10,6} both networks): NumPy
+  161.5 / 211.0 us, C 4.31 / 4.58 us (37x); max |du| 1.0e-13, no step with another engine state
+  or fallback; per call 597 us against 6.1 us;
+- random, {25,25,15} both networks: NumPy 139.7 / 445.9 us, C 6.46 / 10.27 us (22x); max |du|
+  4.6e-13; per call 240 us against 8.0 us.
 
     .venv/bin/python benchmarks/bench_inference.py [--hidden 25,25,15] [--features all|paper]
         [--policy DIR] [--cycle udds] [--nmpc-solvers sqp] [--repeats 5]
