@@ -2,8 +2,12 @@
 default route's trained drives, score on its untrained drives with ``hevmpc.envs.evaluate``
 against the rule and the DP held to the same final SOC (issue 18, docs/envs.md "Baselines").
 
-    .venv/bin/python benchmarks/rl_baselines.py --algo sac --steps 100000 --seed 0 \\
-        --operation full --out runs/rl/sac-full-s0
+    .venv/bin/python benchmarks/rl_baselines.py --algo sac --steps 60000 --seed 0 --operation full \\
+        --soc-price-g 392.2 --soc-restoring-g 1000 --gamma 0.9 --violation-penalty-g 5 \\
+        --out runs/rl/sac-full-s0-g09
+
+(the setup that beats the rule in full operation, docs/envs.md "Baselines"; the options' defaults
+are SB3's settings and the environment's own reward).
 
 Writes ``OUT/results.json`` (settings, wall times, steps, per-drive scores with their summaries),
 ``OUT/results.csv`` (one row per scored drive) and the model (``OUT/model/model.zip``,
