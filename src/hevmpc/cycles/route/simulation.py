@@ -11,6 +11,7 @@ the caller to redraw.
 from __future__ import annotations
 
 import contextlib
+import signal
 import socket
 import subprocess
 import time
@@ -34,6 +35,8 @@ CALL_TIMEOUT_S = 30.0
 """One TraCI call (one simulation step at most) taking longer than this means SUMO hangs."""
 SUMO_EXIT_TIMEOUT_S = 5.0
 """After TraCI's close SUMO writes its outputs and quits; it is killed if it has not by then."""
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+"""The signals that unwind a drive (an interrupt, a pool worker's end): held while SUMO starts."""
 DRIVE_WALL_TIMEOUT_S = 300.0
 """Wall-clock limit of one drive; a 9.6 km drive takes about a second."""
 EGO_STUCK_S = 300.0
@@ -148,13 +151,24 @@ def run_drive(
     wall_deadline = time.monotonic() + DRIVE_WALL_TIMEOUT_S
     conn = None
     with log.open("w") as log_file:
+        # a signal that unwinds the drive (a pool worker's SIGTERM, ``drives._on_sigterm``) while
+        # Popen waits for SUMO's exec would leave that SUMO behind, unknown to the ``finally``
+        # below: held back until ``proc`` exists (SUMO itself starts with the mask as it was)
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             proc = subprocess.Popen(
-                cmd, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=folder
+                cmd,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                cwd=folder,
+                preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_SETMASK, held),
             )
         except OSError as exc:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
             raise SumoError(f"cannot start SUMO ({tools.sumo}): {exc}") from None
         try:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a held signal is handled here
             conn = _connect(traci, port, proc, log)
             sock = getattr(conn, "_socket", None)
             if sock is not None:  # traci has no public call timeout; a hung SUMO must not hang us
