@@ -35,7 +35,6 @@ with hidden visibility but the module's entry. Without a compiler or ``Python.h`
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import sysconfig
@@ -183,11 +182,11 @@ def build_files(files: dict[str, str], folder: Path, compiler: str | None = None
     """The extension of ``files``: from the cache, else its ``.c`` files compiled into it
     (atomically, as ``nmpc_compiled.build_library`` does). Raises ``CompileError``."""
     from hevmpc.policies.nmpc_compiled import (
-        BUILD_TIMEOUT_S,
         CFLAGS,
         COMPILERS,
         LIBS,
         CompileError,
+        compile_into,
         find_compiler,
     )
 
@@ -202,18 +201,7 @@ def build_files(files: dict[str, str], folder: Path, compiler: str | None = None
         for name, text in files.items():
             (Path(tmp) / name).write_text(text, encoding="utf-8")
         sources = [str(Path(tmp) / name) for name in sorted(files) if name.endswith(".c")]
-        fd, partial = tempfile.mkstemp(dir=folder, prefix=f".{target.stem[:16]}-", suffix=".so.part")
-        os.close(fd)
-        try:
-            command = [compiler, *CFLAGS, *EXTRA_CFLAGS, "-I", tmp, "-o", partial, *sources, *LIBS]
-            result = subprocess.run(command, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
-            if result.returncode != 0:
-                tail = (result.stderr or result.stdout).strip().splitlines()[-20:]
-                raise CompileError(f"{' '.join(command)} failed ({result.returncode}):\n" + "\n".join(tail))
-            os.replace(partial, target)
-        finally:
-            if os.path.exists(partial):
-                os.unlink(partial)
+        compile_into(target, [compiler, *CFLAGS, *EXTRA_CFLAGS, "-I", tmp], [*sources, *LIBS])
     return target
 
 

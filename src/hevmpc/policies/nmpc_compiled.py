@@ -130,19 +130,26 @@ def build_library(source: str, compiler: str | None = None, folder: Path | None 
     with tempfile.TemporaryDirectory(prefix="hevmpc-nmpc-c-") as tmp:
         c_file = Path(tmp) / f"{BASENAME}.c"
         c_file.write_text(source)
-        fd, partial = tempfile.mkstemp(dir=folder, prefix=f".{target.stem[:16]}-", suffix=".so.part")
-        os.close(fd)
-        try:
-            command = [compiler, *CFLAGS, "-o", partial, str(c_file), *LIBS]
-            result = subprocess.run(command, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
-            if result.returncode != 0:
-                tail = (result.stderr or result.stdout).strip().splitlines()[-20:]
-                raise CompileError(f"{' '.join(command)} failed ({result.returncode}):\n" + "\n".join(tail))
-            os.replace(partial, target)
-        finally:
-            if os.path.exists(partial):
-                os.unlink(partial)
+        compile_into(target, [compiler, *CFLAGS], [str(c_file), *LIBS])
     return target
+
+
+def compile_into(target: Path, before: list[str], after: list[str]) -> None:
+    """Run ``before -o PARTIAL after`` (the compiler and its flags; the sources and libraries) into
+    a temporary file beside ``target``, then move it into place: a reader never loads a half-written
+    library. A failed build raises ``CompileError`` with the compiler's last lines."""
+    fd, partial = tempfile.mkstemp(dir=target.parent, prefix=f".{target.stem[:16]}-", suffix=".so.part")
+    os.close(fd)
+    try:
+        command = [*before, "-o", partial, *after]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+        if result.returncode != 0:
+            tail = (result.stderr or result.stdout).strip().splitlines()[-20:]
+            raise CompileError(f"{' '.join(command)} failed ({result.returncode}):\n" + "\n".join(tail))
+        os.replace(partial, target)
+    finally:
+        if os.path.exists(partial):
+            os.unlink(partial)
 
 
 _Int = ctypes.c_longlong
