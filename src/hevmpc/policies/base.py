@@ -52,6 +52,21 @@ class Preview:
         return int(self._windows["accel_mps2"].shape[1])
 
 
+PREVIEW_FIELDS: tuple[str, ...] = (
+    "accel_mps2",
+    "speed_mps",
+    "demand_torque_nm",
+    "motor_speed_radps",
+    "engine_speed_radps",
+    "motor_max_generator_torque_nm",
+    "engine_max_torque_nm",
+    "motor_max_torque_nm",
+    "moving",
+)
+"""``Preview``'s fields, in this order: the windows the simulator prepares and the order of the
+PIL's and the compiled policies' observation message (``hevmpc.policies.c_sources``)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Observation:
     """What a policy sees at step k: the state, the step's demand and limits, and the preview."""

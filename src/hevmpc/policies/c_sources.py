@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hevmpc.policies.base import PREVIEW_FIELDS
 from hevmpc.policies.features import FeatureExtractor
 from hevmpc.policies.network_c import FULL_MODE, FULL_SPLIT, FULL_SPLIT_U
 from hevmpc.policies.network_c import header_text as network_header_text
@@ -55,18 +56,6 @@ SCALARS: tuple[str, ...] = (
 )
 """``Observation`` attributes, in message order (``moving`` as 0.0 or 1.0)."""
 
-PREVIEW_FIELDS: tuple[str, ...] = (
-    "accel_mps2",
-    "speed_mps",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "motor_max_generator_torque_nm",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-)
-"""``Preview`` fields, each N doubles, in message order."""
 
 ENGINE_NAMES = ("plant", "on", "off")
 """The decision's engine codes as C names (``PIL_ENGINE_PLANT``, ...): 0 as the operation implies

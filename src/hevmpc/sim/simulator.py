@@ -18,30 +18,19 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
-from hevmpc.policies.base import Observation, Policy, Preview
+from hevmpc.policies.base import PREVIEW_FIELDS, Observation, Policy, Preview
 from hevmpc.preview import PERFECT, Forecaster, forecast_preview, make_forecaster
 from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
 from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
 
 DEFAULT_HORIZON = 10
-_PREVIEW_FIELDS = (
-    "accel_mps2",
-    "speed_mps",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "motor_max_generator_torque_nm",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-)
 
 
 def preview_windows(demand: DriveDemand, horizon: int) -> dict[str, np.ndarray]:
     """For each preview field, an (n_steps, horizon) read-only view: row k is steps k..k+N-1."""
     windows = {}
-    for name in _PREVIEW_FIELDS:
+    for name in PREVIEW_FIELDS:
         values = getattr(demand, name)
         padded = np.concatenate([values, np.zeros(horizon - 1, dtype=values.dtype)])
         windows[name] = sliding_window_view(padded, horizon)
@@ -81,7 +70,7 @@ def simulate(
     if forecaster is None:
         windows = preview_windows(demand, horizon)
     else:
-        forecast = forecast_preview(vehicle, cycle, forecaster, horizon, _PREVIEW_FIELDS)
+        forecast = forecast_preview(vehicle, cycle, forecaster, horizon, PREVIEW_FIELDS)
         windows, rmse_mps = forecast.windows, forecast.rmse_mps
     speed = demand.speed_mps.tolist()
     accel = demand.accel_mps2.tolist()
