@@ -28,6 +28,7 @@ import numpy as np
 
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.cycles.registry import resolve_cycle
+from hevmpc.policies.base import PREVIEW_FIELDS
 from hevmpc.preview import (
     ConstantForecaster,
     DecayForecaster,
@@ -38,7 +39,6 @@ from hevmpc.preview import (
     shipped_predictor,
 )
 from hevmpc.preview.predictor import route_of
-from hevmpc.sim.simulator import _PREVIEW_FIELDS
 from hevmpc.vehicle.vehicle import Vehicle
 
 GOAL_MARKOV_US = 20.0
@@ -95,7 +95,7 @@ def main() -> None:
         whole = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            forecast_preview(vehicle, cycle, forecaster, args.horizon, _PREVIEW_FIELDS)
+            forecast_preview(vehicle, cycle, forecaster, args.horizon, PREVIEW_FIELDS)
             whole.append((time.perf_counter() - t0) / cycle.n_steps * 1e6)
         median = float(np.median(best))
         print(

@@ -13,7 +13,7 @@ from tests.conftest import urban_cycle
 from hevmpc.cli import main
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
-from hevmpc.policies.base import Decision, Observation, Policy
+from hevmpc.policies.base import PREVIEW_FIELDS, Decision, Observation, Policy
 from hevmpc.preview import (
     ConstantForecaster,
     DecayForecaster,
@@ -28,7 +28,7 @@ from hevmpc.preview import (
     shipped_predictor,
 )
 from hevmpc.preview.predictor import PREDICTOR_FILE, predictor_data
-from hevmpc.sim.simulator import _PREVIEW_FIELDS, preview_windows, simulate
+from hevmpc.sim.simulator import preview_windows, simulate
 
 HORIZON = 6
 
@@ -51,7 +51,7 @@ class Recorder(Policy):
         self.seen = []
 
     def decide(self, obs: Observation) -> Decision:
-        self.seen.append({name: np.array(getattr(obs.preview, name)) for name in _PREVIEW_FIELDS})
+        self.seen.append({name: np.array(getattr(obs.preview, name)) for name in PREVIEW_FIELDS})
         return Decision(1.0)
 
 
@@ -78,7 +78,7 @@ def test_perfect_is_todays_preview_exactly(vehicle):
         assert trajectory.summary()["preview"] == "perfect"
         assert "preview_rmse_mps" not in trajectory.summary()
         for k, seen in enumerate(policy.seen):
-            for name in _PREVIEW_FIELDS:
+            for name in PREVIEW_FIELDS:
                 assert np.array_equal(seen[name], windows[name][k]), (k, name)
 
 
@@ -91,9 +91,9 @@ def test_forecast_shape_element_zero_and_summary(vehicle, forecaster):
     # element 0 is the step the driver now demands: exact
     assert np.array_equal(speed[:, 0], cycle.mean_speed_mps)
     assert np.array_equal(accel[:, 0], cycle.accel_mps2)
-    forecast = forecast_preview(vehicle, cycle, forecaster, HORIZON, _PREVIEW_FIELDS)
+    forecast = forecast_preview(vehicle, cycle, forecaster, HORIZON, PREVIEW_FIELDS)
     windows = preview_windows(vehicle.demand(cycle), HORIZON)
-    for name in _PREVIEW_FIELDS:
+    for name in PREVIEW_FIELDS:
         assert forecast.windows[name].shape == (cycle.n_steps, HORIZON)
         assert np.array_equal(forecast.windows[name][:, 0], windows[name][:, 0]), name
     policy = Recorder(vehicle, HORIZON)
