@@ -116,3 +116,82 @@ def test_the_report_has_the_preview_table_and_the_forecast_figure(tiny_run, tmp_
     assert (tmp_path / "report" / "fig_forecast_rmse.png").stat().st_size > 0
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| trained | nmpc | markov | 1 |" in md and "fig_forecast_rmse.png" in md
+
+
+@pytest.fixture(scope="module")
+def forecast_trained_run(tmp_path_factory):
+    """The preview stage of a DNN study on three short trained drives (quick training, a small
+    collection; splitting by drive needs three), with the DNN also trained on the constant
+    forecast's data."""
+    from hevmpc.data.collect import CollectionConfig, collect
+    from hevmpc.learn.train import train_policy
+
+    full = _builtin_set()
+    picked = [i for i, info in enumerate(full.info) if info["set"] == "trained"][:3]
+    drives = DriveSet(
+        full.route,
+        full.seed,
+        [_short(full.drives[i], STEPS) for i in picked],
+        [full.info[i] for i in picked],
+        0.0,
+        full.generator,
+    )
+    study = load_study()
+    study = study.model_copy(
+        update={
+            "dp": study.dp.model_copy(update={"soc_points": 101, "split_points": 41}),
+            "collect": study.collect.model_copy(
+                update={"soc0": [0.6], "min_samples": 1, "speed_scales": [], "soc_reset_steps": None}
+            ),
+            "train": study.train.model_copy(update={"quick": True}),
+            "evaluate": study.evaluate.model_copy(update={"strategies": ["dnn"], "standard_cycles": []}),
+            "preview": study.preview.model_copy(
+                update={
+                    "forecasters": ["constant"],
+                    "drive_sets": ["trained"],
+                    "dnn_trained_on": ["constant"],
+                }
+            ),
+        }
+    )
+    root = tmp_path_factory.mktemp("study")
+    drives.to_dir(root / "drives" / DRIVES_DIR)
+    (root / "dp").mkdir()
+    shutil.copyfile(
+        str(resources.files("hevmpc.dp").joinpath("default_lambda.json")), root / "dp" / "lambda.json"
+    )
+    config = CollectionConfig(
+        soc0=[0.6], min_samples=1, horizon=10, seed=1, lambda_file=str(root / "dp" / "lambda.json")
+    )
+    collect(drives.trained, config, root / "data")
+    train_policy(root / "data", root / "train" / "policy", quick=True, seed=3, features="all", dagger=0)
+    stage = root / "preview"
+    stage.mkdir()
+    inputs = {"drives": root / "drives", "dp": root / "dp", "train": root / "train"}
+    preview = next(s for s in study_stages(study) if s.name == "preview")
+    summary = preview.run(StageContext(study, stage, inputs, quiet=True, workers=1))
+    return stage, summary
+
+
+def test_the_dnn_trained_on_a_forecast_runs_on_it_beside_the_study_s(forecast_trained_run, tmp_path):
+    stage, summary = forecast_trained_run
+    assert summary["runs"] == 6
+    results = json.loads((stage / "results.json").read_text())
+    assert sorted({(r["strategy"], r["variant"], r["preview"]) for r in results}) == [
+        ("dnn", "preview constant", "constant"),
+        ("dnn", "preview constant trained on it", "constant"),
+    ]
+    assert all(r["constraint_violations"] == 0 for r in results)
+    ours = json.loads((stage / "policies" / "constant" / "policy.json").read_text())
+    assert ours["training_config"] is not None
+    assert not (stage / ".work").exists()
+    perfect = [
+        dict(r, variant="", label="dnn", preview="perfect")
+        for r in results
+        if r["variant"] == "preview constant"
+    ]
+    build_report(tmp_path / "report", perfect, stage / "traces", preview_results=results)
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert (
+        "| trained | dnn | constant | 3 |" in md and "| trained | dnn | constant, trained on it | 3 |" in md
+    )

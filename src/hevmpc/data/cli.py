@@ -155,6 +155,23 @@ def collect_command(
             "the demand's; default: the file's vehicle key, else paper.",
         ),
     ] = None,
+    preview: Annotated[
+        str | None,
+        typer.Option(
+            "--preview",
+            help="What the NMPC is told of the next N steps: perfect (the drives' true future) or a "
+            "forecast, constant, decay, markov or nn (the one the network will be deployed with); "
+            "default: the file's collect.preview, else perfect.",
+        ),
+    ] = None,
+    predictor: Annotated[
+        Path | None,
+        typer.Option(
+            "--predictor",
+            help="Predictor folder (hevmpc predict fit) for --preview markov, decay or nn; default: "
+            "the file's collect.predictor, else the one shipped for the default route.",
+        ),
+    ] = None,
     workers: Annotated[int, typer.Option("--workers", help="Local worker processes.")] = 2,
     scheduler: Annotated[
         str | None, typer.Option("--scheduler", help="Dask scheduler address, e.g. tcp://host:8786.")
@@ -177,6 +194,8 @@ def collect_command(
     if out.exists() and not force:
         raise InputError(f"{out}: output folder exists (use --force to replace it)")
     source, collection, file_vehicle = _from_file(config) if config else _default()
+    given = {"preview": preview, "predictor": None if predictor is None else str(predictor)}
+    collection = collection.model_copy(update={k: v for k, v in given.items() if v is not None})
     veh = resolve_vehicle(vehicle if vehicle is not None else file_vehicle)
     progress = progress_enabled(quiet)
     if drives_dir is not None:

@@ -26,6 +26,12 @@ Coverage (issue 14): a network is only asked where its data went, so the collect
   stretched by sqrt(f) (``scaled_drive``): accelerations scale by sqrt(f), the distance by
   f^1.5; the cycle validator (|a| <= 5 m/s^2) checks the result.
 
+Preview: ``preview`` = a forecast kind gives the NMPC, and so the recorded features, the
+forecast its deployment will have instead of the drive's true future (SPEC "Preview"); the plant
+drives the true drive. A drive's forecast is made once on the whole drive, and each reset segment
+reads its rows of it, so a forecaster that reads the speed history or the route position sees the
+drive's, not the segment's. The predictor's content hash belongs to the collection's identity.
+
 Parallel: local worker processes, or a Dask distributed cluster (``scheduler`` address). Episodes
 are deterministic (the NMPC has no randomness); the seed's ``SeedSequence`` only draws the extra
 initial SOCs needed to reach ``min_samples``, so either backend gives the same samples.
@@ -89,6 +95,13 @@ class CollectionConfig(BaseModel):
     """lambda.json for the NMPC; the package default when absent."""
     features: list[str] | None = None
     """Feature names (hevmpc.policies.features); default: the paper's plus the richer set."""
+    preview: str = "perfect"
+    """What the NMPC previews (``hevmpc.preview``): the drive's true future (``perfect``, the
+    paper's) or a forecast kind, so that the network learns from the forecast its deployment will
+    have (module docstring)."""
+    predictor: str | None = None
+    """The fitted forecaster (``hevmpc predict fit``'s folder) of a ``preview`` that takes one;
+    default: the shipped one."""
 
 
 @dataclass(frozen=True)
@@ -188,10 +201,13 @@ def run_episode(
     ``vehicle`` defaults to the default vehicle; ``equivalence_factor`` (the NMPC's lambda) to
     the one ``config.lambda_file`` or the package gives (``NmpcPolicy``)."""
     from hevmpc.learn.dataset import engine_names, samples_frame
+    from hevmpc.policies.base import PREVIEW_FIELDS
     from hevmpc.policies.nmpc import NmpcPolicy
     from hevmpc.policies.nmpc_settings import default_nmpc_settings
+    from hevmpc.preview import forecast_preview, make_forecaster
     from hevmpc.sim.simulator import simulate
 
+    vehicle = vehicle or Vehicle.default()
     full = is_full(vehicle)
     features = config.features or default_features(config.horizon, full)
     # labels that are a function of the network's inputs: without the full operation's integral
@@ -201,7 +217,7 @@ def run_episode(
         update={"full": settings.full.model_copy(update={"lambda_integral_gain": 0.0})}
     )
     nmpc = NmpcPolicy(
-        vehicle or Vehicle.default(),
+        vehicle,
         horizon=config.horizon,
         lambda_file=config.lambda_file,
         equivalence_factor=equivalence_factor,
@@ -209,8 +225,12 @@ def run_episode(
     )
     recorder = _Recorder(nmpc, features)
     drive = episode.drive
+    forecaster = make_forecaster(config.preview, config.predictor)
+    forecast = None
+    if forecaster is not None:  # made once on the whole drive (module docstring)
+        forecast = forecast_preview(vehicle, drive, forecaster, config.horizon, PREVIEW_FIELDS)
     if not episode.resets:
-        simulate(drive, recorder, soc0=episode.soc0, horizon=config.horizon)
+        simulate(drive, recorder, soc0=episode.soc0, horizon=config.horizon, preview=forecast or "perfect")
         rows = recorder.rows
     else:
         rows = []
@@ -226,7 +246,8 @@ def run_episode(
                 drive.grade_pct[start : last + 1],
                 sample_time_s=drive.sample_time_s,
             )
-            simulate(segment, recorder, soc0=soc, horizon=config.horizon)
+            preview = "perfect" if forecast is None else forecast.rows(start, last)
+            simulate(segment, recorder, soc0=soc, horizon=config.horizon, preview=preview)
             rows += [(start + r[0], *r[1:]) for r in recorder.rows if r[0] < end - start]
     n = len(rows)
     frame = samples_frame(
@@ -387,6 +408,23 @@ def _dask_results(
         client.close()
 
 
+def _predictor_hash(config: CollectionConfig, vehicle: Vehicle, drives: Sequence[Cycle]) -> str | None:
+    """Check the preview before any episode (an unknown kind, a predictor of another kind, sample
+    time or route: one line, exit 2); the content hash of its predictor file, if it has one."""
+    from hevmpc.preview import make_forecaster
+    from hevmpc.preview.predictor import PREDICTOR_FILE, check_forecaster
+
+    forecaster = make_forecaster(config.preview, config.predictor)
+    if forecaster is not None:
+        for drive in drives:
+            check_forecaster(forecaster, vehicle, drive)
+    if config.predictor is None:
+        return None
+    path = Path(config.predictor)
+    file = path / PREDICTOR_FILE if path.is_dir() else path
+    return hashlib.sha256(file.read_bytes()).hexdigest()[:16]
+
+
 def collect(
     drives: Sequence[Cycle],
     config: CollectionConfig,
@@ -408,6 +446,7 @@ def collect(
     if out.exists():
         raise InputError(f"{out}: output folder exists (use --force to replace it)")
     vehicle = vehicle or Vehicle.default()
+    predictor = _predictor_hash(config, vehicle, drives)
     episodes = plan_episodes(drives, config, vehicle)
     from hevmpc.dp.study import nmpc_lambda
 
@@ -419,6 +458,7 @@ def collect(
         "drives": [d.name for d in drives],
         "drive_hash": [hashlib.sha256(np.asarray(d.speed_mps).tobytes()).hexdigest()[:16] for d in drives],
         "episodes": len(episodes),
+        **({"predictor_sha256": predictor} if predictor else {}),
     }
     partial = partial_dir(out)
     _open_partial(partial, identity)

@@ -119,17 +119,25 @@ class PreviewConfig(_Section):
     """The route drives run on each forecast (all drives of each set listed)."""
     nn_iterations: int = Field(ge=1)
     """Full-batch Adam iterations of the ``nn`` fit (the shipped network's: 3,000)."""
+    dnn_trained_on: list[PreviewKind] = Field(default_factory=list)
+    """Forecasts (of ``forecasters``) the DNN is also trained on: the study's collection and
+    training again, the NMPC previewing that forecast, and the network run with it (the preview
+    table's "DNN trained on it" rows); [] trains none, as the quick budget does."""
 
     @model_validator(mode="after")
     def _check_unique(self) -> PreviewConfig:
         lists: tuple[tuple[str, list[str]], ...] = (
             ("forecasters", list(self.forecasters)),
             ("drive_sets", list(self.drive_sets)),
+            ("dnn_trained_on", list(self.dnn_trained_on)),
         )
         for key, values in lists:
             doubled = sorted({k for k in values if values.count(k) > 1})
             if doubled:
                 raise ValueError(f"{key}: {', '.join(doubled)} listed twice")
+        missing = [k for k in self.dnn_trained_on if k not in self.forecasters]
+        if missing:
+            raise ValueError(f"dnn_trained_on: {', '.join(missing)} not among the forecasters")
         return self
 
 

@@ -99,6 +99,18 @@ def _dp(ctx: StageContext) -> dict[str, Any]:
 
 
 def _collect(ctx: StageContext) -> dict[str, Any]:
+    # collected in the stage's scratch, which an interrupted run keeps: the next run resumes there
+    scratch = (ctx.work_dir or ctx.out_dir / ".work") / DATASET_DIR
+    dataset = _collected(ctx, scratch)
+    scratch.rename(ctx.out_dir / DATASET_DIR)
+    return {"samples": dataset["samples"], "hash": dataset["hash"]}
+
+
+def _collected(
+    ctx: StageContext, folder: Path, preview: str = "perfect", predictor: str | None = None
+) -> dict[str, Any]:
+    """The study's NMPC dataset (``[collect]``) collected into ``folder`` (kept there if the run
+    stops after it), the NMPC previewing ``preview``; its ``dataset.json``."""
     from hevmpc.cycles.route import DriveSet
     from hevmpc.data.collect import CollectionConfig, collect
 
@@ -115,70 +127,66 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
         soc_reset_steps=c.soc_reset_steps,
         speed_scales=c.speed_scales,
         lambda_file=str(ctx.inputs["dp"] / "lambda.json"),
+        preview=preview,
+        predictor=predictor,
     )
-    # collected in the stage's scratch, which an interrupted run keeps: the next run resumes there
-    scratch = (ctx.work_dir or ctx.out_dir / ".work") / DATASET_DIR
-    scratch.parent.mkdir(parents=True, exist_ok=True)
-    if (scratch / DATASET_JSON).is_file():  # collected in full by a run that stopped after it
-        dataset = json.loads((scratch / DATASET_JSON).read_text())
-    else:
-        dataset = collect(
-            drives,
-            config,
-            scratch,
-            vehicle=study_vehicle(ctx.config),
-            workers=ctx.workers or c.workers,
-            scheduler=ctx.scheduler,
-            progress=progress_enabled(ctx.quiet),
-        )
-    scratch.rename(ctx.out_dir / DATASET_DIR)
-    return {"samples": dataset["samples"], "hash": dataset["hash"]}
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    if (folder / DATASET_JSON).is_file():  # collected in full by a run that stopped after it
+        dataset: dict[str, Any] = json.loads((folder / DATASET_JSON).read_text())
+        return dataset
+    return collect(
+        drives,
+        config,
+        folder,
+        vehicle=study_vehicle(ctx.config),
+        workers=ctx.workers or c.workers,
+        scheduler=ctx.scheduler,
+        progress=progress_enabled(ctx.quiet),
+    )
 
 
 def _train(ctx: StageContext) -> dict[str, Any]:
     """The network by the structure search (``[train]``), and one more per ``[ablation] dnn_seeds``
     on the structure the search chose (``policy_seed<S>``), for the spread over seeds."""
-    from hevmpc.learn.train import train_policy
-
-    c = ctx.config.train
-    detector = f"[policy]\nood = {json.dumps(c.ood)}\n"
-    settings = ctx.out_dir / "train_settings.toml"
-    settings.write_text(detector)
-    # DAgger (default_train.toml [dagger]) rolls out on the trained drives; rounds resume from the scratch
     scratch = ctx.work_dir or ctx.out_dir / ".work"
-    log = None if ctx.quiet else ctx.log
-    dagger: dict[str, Any] = {"drives": ctx.inputs["drives"] / DRIVES_DIR, "log": log}
-    policy = train_policy(
-        ctx.inputs["collect"] / DATASET_DIR,
-        ctx.out_dir / POLICY_DIR,
-        config=settings,
-        quick=c.quick,
-        seed=c.seed,
-        features=c.features,
-        progress=progress_enabled(ctx.quiet),
-        work_dir=scratch / f"dagger_seed{c.seed}",
-        **dagger,
-    )
+    data = ctx.inputs["collect"] / DATASET_DIR
+    policy = _trained(ctx, data, ctx.out_dir / POLICY_DIR, scratch)
     summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
     if "dagger" in policy:
         summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
     chosen = policy["hyperparameters"]["chosen_neurons"]
     for seed in ctx.config.ablation.dnn_seeds:
-        fixed = ctx.out_dir / f"structure_seed{seed}.toml"
-        fixed.write_text(f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n\n{detector}")
-        extra = train_policy(
-            ctx.inputs["collect"] / DATASET_DIR,
-            ctx.out_dir / f"{POLICY_DIR}_seed{seed}",
-            config=fixed,
-            quick=c.quick,
-            seed=seed,
-            features=c.features,
-            progress=progress_enabled(ctx.quiet),
-            work_dir=scratch / f"dagger_seed{seed}",
-            **dagger,
-        )
+        structure = f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n\n"
+        extra = _trained(ctx, data, ctx.out_dir / f"{POLICY_DIR}_seed{seed}", scratch, seed, structure)
         summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
     return summary
+
+
+def _trained(
+    ctx: StageContext, data: Path, out: Path, scratch: Path, seed: int | None = None, structure: str = ""
+) -> dict[str, Any]:
+    """The study's network (``[train]``: the structure search or ``structure``'s settings, its
+    inputs, detector and seed (or ``seed``); DAgger as default_train.toml sets it, rolling out on
+    the trained drives, its rounds resumed from ``scratch``) trained on the dataset ``data`` into
+    ``out`` (its settings file beside it); the policy's metadata."""
+    from hevmpc.learn.train import train_policy
+
+    c = ctx.config.train
+    seed = c.seed if seed is None else seed
+    settings = out.parent / f"{out.name}_settings.toml"
+    settings.write_text(f"{structure}[policy]\nood = {json.dumps(c.ood)}\n")
+    return train_policy(
+        data,
+        out,
+        config=settings,
+        quick=c.quick,
+        seed=seed,
+        features=c.features,
+        progress=progress_enabled(ctx.quiet),
+        work_dir=scratch / f"dagger_seed{seed}",
+        drives=ctx.inputs["drives"] / DRIVES_DIR,
+        log=None if ctx.quiet else ctx.log,
+    )
 
 
 def _job_inputs(ctx: StageContext) -> dict[str, Any]:
@@ -331,16 +339,39 @@ def _fitted_predictors(ctx: StageContext, scratch: Path) -> dict[str, str | None
     return paths
 
 
+FORECAST_POLICIES_DIR = "policies"
+"""The preview stage's networks trained on forecast data: ``policies/KIND`` (``[preview] dnn_trained_on``)."""
+
+
+def _forecast_trained_policy(ctx: StageContext, scratch: Path, kind: str, predictor: str | None) -> Path:
+    """The study's collection and training (``_collected``, ``_trained``) again with the NMPC
+    previewing the ``kind`` forecast: the network its deployment with that forecast would get.
+    Both kept in the scratch (a resumed stage goes on from the dataset or the policy)."""
+    out = scratch / FORECAST_POLICIES_DIR / kind
+    if (out / "policy.json").is_file():
+        return out
+    data = scratch / f"{DATASET_DIR}_{kind}"
+    if not ctx.quiet:
+        ctx.log(f"preview: collecting with the {kind} forecast, then training the DNN on it")
+    _collected(ctx, data, kind, predictor)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _trained(ctx, data, out, scratch / f"training_{kind}")
+    return out
+
+
 def _preview(ctx: StageContext) -> dict[str, Any]:
     """The study's NMPC and DNN on every drive of ``[preview] drive_sets`` with each ``[preview]``
     forecast, each run with its equal-final-SOC DP reference (``results.json``; the perfect
-    preview's runs are the evaluate stage's); the fitted forecasters (``predictors/KIND``) and
+    preview's runs are the evaluate stage's), and the DNN trained on each ``[preview]
+    dnn_trained_on`` forecast's data run with that forecast (``policies/KIND``); the fitted
+    forecasters (``predictors/KIND``) and
     each forecast's speed RMSE by horizon step on the trained and untrained drives and the
     standard cycles (``rmse.json``)."""
     from hevmpc.cycles.route import DriveSet
     from hevmpc.cycles.standard import standard_cycle
     from hevmpc.experiments.evaluate import EvalJob
     from hevmpc.preview import make_forecaster, pooled_rmse_mps
+    from hevmpc.reports.report import TRAINED_ON_FORECAST
 
     c = ctx.config.preview
     drive_set = DriveSet.from_dir(ctx.inputs["drives"] / DRIVES_DIR)
@@ -379,8 +410,27 @@ def _preview(ctx: StageContext) -> dict[str, Any]:
         for strategy in preview_strategies(ctx.config)
         for kind in c.forecasters
     ]
-    if (scratch / PREDICTORS_DIR).is_dir():  # kept with the stage (the scratch goes once it is done)
-        shutil.copytree(scratch / PREDICTORS_DIR, ctx.out_dir / PREDICTORS_DIR)
+    if "dnn" in preview_strategies(ctx.config):
+        for kind in c.dnn_trained_on:
+            policy = _forecast_trained_policy(ctx, scratch, kind, predictors[kind])
+            jobs += [
+                EvalJob(
+                    **{**common, "policy_dir": str(policy.resolve())},
+                    cycle=cycle,
+                    drive_set=name,
+                    strategy="dnn",
+                    trace_dir=str(traces),
+                    variant=f"preview {kind} {TRAINED_ON_FORECAST}",
+                    preview=kind,
+                    predictor=predictors[kind],
+                )
+                for name in c.drive_sets
+                for cycle in sets[name]
+            ]
+    # kept with the stage (the scratch goes once it is done)
+    for kept in (PREDICTORS_DIR, FORECAST_POLICIES_DIR):
+        if (scratch / kept).is_dir():
+            shutil.copytree(scratch / kept, ctx.out_dir / kept)
     results = _run_stored(ctx, jobs, scratch, traces)
     (ctx.out_dir / RMSE_JSON).write_text(json.dumps({"horizon": horizon, "rmse_mps": rmse}, indent=2) + "\n")
     return {"runs": len(results), "forecasters": list(c.forecasters)}
@@ -574,6 +624,12 @@ def study_stages(config: StudyConfig) -> list[Stage]:
                     "horizon": c.nmpc.horizon,
                     "grid": [c.dp.soc_points, c.dp.split_points],
                     "vehicle": _vehicle_key(c),
+                    # the forecast-trained networks are the study's collection and training again
+                    **(
+                        {"collect": c.collect.model_dump(exclude={"workers"}), "train": c.train.model_dump()}
+                        if c.preview.dnn_trained_on
+                        else {}
+                    ),
                 },
                 _preview,
                 "the NMPC and the DNN on a forecast preview",

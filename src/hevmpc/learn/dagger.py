@@ -66,6 +66,12 @@ class Expert:
     vehicle: Vehicle
     equivalence_factor: EquivalenceFactor
     horizon: int
+    preview: str = "perfect"
+    """What the NMPC previewed in the collection (``hevmpc.preview``): every rollout, the
+    network's and the NMPC's, previews the same (a network trained on forecast data is rolled
+    out and labelled on that forecast)."""
+    predictor: str | None = None
+    """The forecast's predictor folder (None: the shipped one)."""
 
 
 def nmpc_sample(step: Any, horizon: int) -> tuple[NDArray[np.float64], str, float]:
@@ -126,6 +132,7 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
     """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks) and rows."""
     from hevmpc.policies.neural import NeuralPolicy
     from hevmpc.policies.nmpc import NmpcPolicy
+    from hevmpc.preview import make_forecaster
     from hevmpc.sim.simulator import simulate
 
     e = job.expert
@@ -140,7 +147,8 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
         policy = NeuralPolicy(e.vehicle, policy_dir=job.policy_dir, horizon=e.horizon)
         if job.label:
             policy = _Labelled(policy, nmpc(), job.features)
-    trajectory = simulate(job.drive, policy, soc0=job.soc0, horizon=e.horizon)
+    preview = make_forecaster(e.preview, e.predictor) or "perfect"
+    trajectory = simulate(job.drive, policy, soc0=job.soc0, horizon=e.horizon, preview=preview)
     summary = trajectory.summary()
     result = {
         "drive": job.drive.name,
@@ -299,6 +307,7 @@ def run_dagger(
         "vehicle": expert.vehicle.content_hash,
         "lambda": repr(expert.equivalence_factor),
         "horizon": expert.horizon,
+        **({"preview": expert.preview, "predictor": expert.predictor} if expert.preview != "perfect" else {}),
     }
     _open_scratch(scratch, identity)
     jobs = [(drive, soc) for soc in d.soc0 for drive in drives]

@@ -365,7 +365,14 @@ def dagger_expert(dataset: Dataset, vehicle: Vehicle | str | None, lambda_file: 
                 )
             lambda_file = recorded
     factor, _origin = nmpc_lambda(veh, lambda_file)
-    return Expert(vehicle=veh, equivalence_factor=factor, horizon=dataset.horizon)
+    # the preview the collection gave the NMPC (a forecast: the network's rollouts get it too)
+    collection = (dataset.meta.get("config") or {}).get("config") or {}
+    preview, predictor = collection.get("preview", "perfect"), collection.get("predictor")
+    if predictor is not None and not Path(predictor).exists():
+        raise InputError(f"{dataset.path}: collected with the predictor {predictor}, which is gone")
+    return Expert(
+        vehicle=veh, equivalence_factor=factor, horizon=dataset.horizon, preview=preview, predictor=predictor
+    )
 
 
 def load_drives(folder: str | Path, sample_time_s: float) -> list[Cycle]:

@@ -247,11 +247,18 @@ def check_forecaster(forecaster: Forecaster, vehicle: Vehicle, cycle: Cycle) -> 
 
 @dataclass(frozen=True)
 class ForecastPreview:
-    """The preview windows a forecast makes (as ``hevmpc.sim.simulator.preview_windows``) and
-    its speed RMSE by horizon element."""
+    """The preview windows a forecast makes (as ``hevmpc.sim.simulator.preview_windows``), its
+    speed RMSE by horizon element and the forecaster's kind. ``hevmpc.sim.simulate`` takes one
+    made beforehand, e.g. a whole drive's forecast cut to a part of it (``rows``)."""
 
     windows: dict[str, np.ndarray]
     rmse_mps: list[float]
+    kind: str
+
+    def rows(self, start: int, stop: int) -> ForecastPreview:
+        """The forecast of steps ``start`` .. ``stop - 1`` (as made on the whole drive: a forecaster
+        that reads the history or the route position saw all of it); the RMSE stays the drive's."""
+        return ForecastPreview({k: v[start:stop] for k, v in self.windows.items()}, self.rmse_mps, self.kind)
 
 
 def forecast_preview(
@@ -270,4 +277,4 @@ def forecast_preview(
         values = np.asarray(getattr(demand, name)).reshape(shape)
         values.setflags(write=False)
         windows[name] = values
-    return ForecastPreview(windows, forecast_rmse_mps(speed, cycle))
+    return ForecastPreview(windows, forecast_rmse_mps(speed, cycle), forecaster.kind)

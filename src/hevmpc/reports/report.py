@@ -252,6 +252,9 @@ def ablation_table(results: list[dict[str, Any]]) -> Table | None:
 
 PREVIEW_STRATEGIES = ("nmpc", "dnn")
 """The strategies the preview table shows on each forecast (the study's preview stage runs them)."""
+TRAINED_ON_FORECAST = "trained on it"
+"""The end of a preview run's variant whose DNN was trained on that forecast's data (``[preview]
+dnn_trained_on``): its own rows, ``KIND, trained on it``."""
 NO_PREVIEW_STRATEGY = "aecms"
 """The strategy set beside them: it reads no preview, so no forecast changes it."""
 _PREVIEW_HEADER = [
@@ -311,7 +314,12 @@ def preview_table(
     mains = main_runs(results)
     horizon = int(rmse["horizon"]) if rmse else None
     by_kind = rmse.get("rmse_mps", {}) if rmse else {}
-    kinds = list(dict.fromkeys(str(r["preview"]) for r in preview_results))
+
+    def label(run: dict[str, Any]) -> str:
+        trained = str(run.get("variant", "")).endswith(TRAINED_ON_FORECAST)
+        return f"{run['preview']}, {TRAINED_ON_FORECAST}" if trained else str(run["preview"])
+
+    kinds = list(dict.fromkeys(label(r) for r in preview_results))
     rows: list[list[Any]] = []
     for drive_set in SET_ORDER:
         for strategy in PREVIEW_STRATEGIES:
@@ -323,8 +331,8 @@ def preview_table(
             if own:
                 rows.append(_preview_row(drive_set, strategy, "perfect", own, perfect, 0.0))
             for kind in kinds:
-                runs = [r for r in forecast if r["preview"] == kind]
-                values = by_kind.get(drive_set, {}).get(kind)
+                runs = [r for r in forecast if label(r) == kind]
+                values = by_kind.get(drive_set, {}).get(kind.split(",")[0])
                 if runs:
                     rmse_last = float(values[-1]) if values else None
                     rows.append(_preview_row(drive_set, strategy, kind, runs, perfect, rmse_last))
@@ -342,7 +350,9 @@ def preview_table(
         "fitted on the study's trained drives), the plant driving the true cycle. vs perfect: the run's gap "
         "to the DP at its own final SOC minus the perfect-preview run's on the same drive, in percentage "
         "points. The A-ECMS reads no preview: the same runs under any forecast. Speed RMSE: the forecast's, "
-        "pooled over the set's steps, at the horizon's last step.",
+        "pooled over the set's steps, at the horizon's last step. 'KIND, trained on it': the DNN trained on "
+        "data the NMPC collected with that forecast (the study's collection and training otherwise), run "
+        "with it; the other DNN rows are the study's network, trained on the perfect preview.",
     )
 
 

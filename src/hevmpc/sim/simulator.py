@@ -19,7 +19,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.policies.base import PREVIEW_FIELDS, Observation, Policy, Preview
-from hevmpc.preview import PERFECT, Forecaster, forecast_preview, make_forecaster
+from hevmpc.preview import PERFECT, Forecaster, ForecastPreview, forecast_preview, make_forecaster
 from hevmpc.sim.trajectory import TRACE_COLUMNS, Trajectory
 from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.vehicle import DriveDemand, Vehicle
@@ -44,13 +44,14 @@ def simulate(
     soc0: float | None = None,
     horizon: int | None = None,
     vehicle: Vehicle | None = None,
-    preview: Forecaster | str = PERFECT,
+    preview: Forecaster | ForecastPreview | str = PERFECT,
 ) -> Trajectory:
     """Run ``policy`` in closed loop on ``cycle`` from ``soc0`` (default SOC_ref), with a preview
     of ``horizon`` steps (default: what the policy declares, ``policy.preview_steps``), on
     ``vehicle`` (default the policy's); the whole trace. ``preview``: ``"perfect"`` (the cycle's
     true future), a forecaster or a kind (``hevmpc.preview.make_forecaster``), whose forecast
-    the observation's preview is made of; the plant drives the true cycle either way."""
+    the observation's preview is made of, or a forecast made beforehand (``ForecastPreview``, one
+    row per step of ``cycle``); the plant drives the true cycle either way."""
     vehicle = vehicle or policy.vehicle
     battery = vehicle.params.battery
     soc = battery.soc_reference if soc0 is None else float(soc0)
@@ -65,12 +66,23 @@ def simulate(
     demand = vehicle.demand(cycle)
     plant = Plant(vehicle)
     drive = plant.prepare(demand)
-    forecaster = make_forecaster(preview) if isinstance(preview, str) else preview
+    forecast = None
+    if isinstance(preview, ForecastPreview):
+        forecast = preview
+        width = {w.shape for w in forecast.windows.values()}
+        if width != {(demand.n_steps, horizon)}:
+            raise InputError(
+                f"{cycle.name}: a forecast of {sorted(width)} (steps, horizon) windows for "
+                f"{demand.n_steps} steps at horizon {horizon}"
+            )
+    else:
+        forecaster = make_forecaster(preview) if isinstance(preview, str) else preview
+        if forecaster is not None:
+            forecast = forecast_preview(vehicle, cycle, forecaster, horizon, PREVIEW_FIELDS)
     rmse_mps = None
-    if forecaster is None:
+    if forecast is None:
         windows = preview_windows(demand, horizon)
     else:
-        forecast = forecast_preview(vehicle, cycle, forecaster, horizon, PREVIEW_FIELDS)
         windows, rmse_mps = forecast.windows, forecast.rmse_mps
     speed = demand.speed_mps.tolist()
     accel = demand.accel_mps2.tolist()
@@ -114,7 +126,7 @@ def simulate(
         sample_time_s=cycle.sample_time_s,
         distance_km=cycle.distance_km,
         policy_settings=policy.describe(),
-        preview=PERFECT if forecaster is None else forecaster.kind,
+        preview=PERFECT if forecast is None else forecast.kind,
         preview_rmse_mps=rmse_mps,
     )
 
