@@ -21,6 +21,7 @@ from hevmpc.learn.dagger import (
     aggregate,
     nmpc_sample,
     run_dagger,
+    with_structure,
 )
 from hevmpc.learn.dataset import load_dataset, write_dataset
 from hevmpc.learn.train import dagger_expert, split_like, train_network, train_policy, write_policy
@@ -76,8 +77,10 @@ def tiny(rounds: int):
     )
 
 
-def fit(data, config, split, label):
-    return train_network(data, config, split_drives=split)
+def fit(data, config, split, label, fixed):
+    return train_network(
+        data, config if fixed is None else with_structure(config, fixed["split"]), split_drives=split
+    )
 
 
 def weights(folder):
@@ -111,7 +114,7 @@ class _Asking(Policy):
 
     def decide(self, obs) -> Decision:
         if obs.moving and obs.demand_torque_nm > 0:
-            u, status, _ = nmpc_sample(self.nmpc.step(obs), HORIZON)
+            u, status, _, _ = nmpc_sample(self.nmpc.step(obs), HORIZON)
             self.rows.append(
                 (obs.step, obs.soc, self.extract(obs, np.empty(len(self.extract.names))), u, status)
             )
@@ -241,11 +244,11 @@ def test_an_interrupted_run_resumes_after_its_last_complete_round(data_dir, tmp_
     expert = dagger_expert(dataset, None, None)
     labels: list[str] = []
 
-    def stop_in_round_1(data, config, split, label):
+    def stop_in_round_1(data, config, split, label, fixed):
         labels.append(label)
         if len(labels) == 2:
             raise Interrupted(signal.SIGINT)
-        return fit(data, config, split, label)
+        return fit(data, config, split, label, fixed)
 
     with pytest.raises(Interrupted):
         run_dagger(dataset, tiny(1), DRIVES, expert, tmp_path, train=stop_in_round_1, write=write_policy)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 from tests.conftest import urban_cycle
 from tests.unit.test_full_strategies import assert_minimum_on_time
@@ -99,8 +100,65 @@ def test_collect_and_train_in_full_operation(tmp_path, full):
     assert mode_meta["training_data"]["samples"] == data.n_samples
     t = simulate(drives[1], make_policy("dnn", full, policy_dir=tmp_path / "policy"), soc0=0.6)
     assert t.summary()["constraint_violations"] == 0
-    with pytest.raises(InputError, match="paper operation only"):
-        train_policy(tmp_path / "data", tmp_path / "policy2", quick=True, dagger=1)
+    # DAgger in full operation: the network (mode and split) rolled out, the collection's NMPC
+    # (no integral feedback) labelling its states with u* and the plan's engine state
+    meta = train_policy(
+        tmp_path / "data",
+        tmp_path / "dagger",
+        quick=True,
+        dagger=1,
+        drives=drives,
+        vehicle=full,
+        work_dir=tmp_path / "scratch",
+    )
+    rounds = meta["dagger"]["per_round"]
+    assert meta["operation"] == "full" and [r["round"] for r in rounds] == [0, 1]
+    assert rounds[1]["samples"] > rounds[0]["samples"] == data.n_samples
+    mode_meta = json.loads((tmp_path / "dagger" / MODE_DIR / "policy.json").read_text())
+    assert mode_meta["training_data"]["samples"] == rounds[1]["samples"]
+    assert mode_meta["hidden_layers"] == rounds[0]["mode_hidden_layers"]
+    t = simulate(drives[1], make_policy("dnn", full, policy_dir=tmp_path / "dagger"), soc0=0.6)
+    assert t.summary()["constraint_violations"] == 0
+
+
+@pytest.mark.slow
+def test_dagger_labels_full_operation_as_the_collection_does(tmp_path, full):
+    """A round's labels on the network's own states: the plan's engine state (0/1, no NaN) and
+    u* = 0 where the plan starts off, by the NMPC that collected (no integral SOC feedback);
+    later rounds keep each network's structure."""
+    from hevmpc.learn.config import default_train_config
+    from hevmpc.learn.dagger import LABELS_FILE, labelling_nmpc, run_dagger
+    from hevmpc.learn.train import dagger_expert, full_networks, write_full_policy
+
+    drives = [urban_cycle(150, peak, f"urban-{i}") for i, peak in enumerate((14.0, 17.0, 20.0))]
+    config = CollectionConfig(soc0=[0.6], min_samples=100, horizon=HORIZON, seed=1)
+    collect(drives, config, tmp_path / "data", vehicle=full)
+    dataset = load_dataset(tmp_path / "data")
+    expert = dagger_expert(dataset, full, None)
+    assert labelling_nmpc(expert).settings.full.lambda_integral_gain == 0.0
+    settings = default_train_config().quick_variant().with_dagger(1)
+    settings = settings.model_copy(
+        update={"dagger": settings.dagger.model_copy(update={"dp_reference": False})}
+    )
+    outcome = run_dagger(
+        dataset,
+        settings,
+        drives,
+        expert,
+        tmp_path / "scratch",
+        train=lambda d, c, split, label, fixed: full_networks(d, c, split_drives=split, fixed=fixed),
+        write=lambda folder, d, c, networks: write_full_policy(folder, c, networks),
+    )
+    labels = pd.read_parquet(tmp_path / "scratch" / "round-00" / LABELS_FILE)
+    ok = labels[labels["status"] == "ok"]
+    engine = ok[engine_names(HORIZON)].to_numpy()
+    assert len(ok) > 50 and set(np.unique(engine)) <= {0.0, 1.0}
+    assert (ok.loc[engine[:, 0] == 0.0, "u_0"] == 0.0).all()
+    assert outcome.dataset.engine_targets is not None
+    assert outcome.dataset.engine_targets.shape[0] == dataset.n_samples + len(ok)
+    first, last = outcome.rounds
+    assert last["hidden_layers"] == first["hidden_layers"]
+    assert last["mode_hidden_layers"] == first["mode_hidden_layers"]
 
 
 def test_engine_columns_are_named_by_step():

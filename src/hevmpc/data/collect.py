@@ -174,19 +174,12 @@ class _Recorder(Policy):
         self.rows = []
 
     def decide(self, obs: Observation) -> Decision:
+        from hevmpc.learn.dagger import nmpc_sample
+
         step = self.nmpc.step(obs)
         if obs.moving and obs.demand_torque_nm > 0:
-            solution = step.solution
-            horizon = self.nmpc.horizon
-            if solution is None:
-                u = np.full(horizon, np.nan)
-                status, solve_us = step.reason, 0.0
-            else:
-                u = np.asarray(solution.u, dtype=float)
-                status, solve_us = solution.status, solution.solve_time_s * 1e6
             x = self.extract(obs, np.empty(self.n_features))
-            on = np.full(horizon, np.nan) if step.schedule is None else step.schedule.astype(float)
-            self.rows.append((obs.step, x, u, status, solve_us, on))
+            self.rows.append((obs.step, x, *nmpc_sample(step, self.nmpc.horizon)))
         return Decision(step.u, step.fallback, step.engine_on)
 
 
@@ -203,19 +196,14 @@ def run_episode(
     from hevmpc.learn.dataset import engine_names, samples_frame
     from hevmpc.policies.base import PREVIEW_FIELDS
     from hevmpc.policies.nmpc import NmpcPolicy
-    from hevmpc.policies.nmpc_settings import default_nmpc_settings
+    from hevmpc.policies.nmpc_settings import labelling_nmpc_settings
     from hevmpc.preview import forecast_preview, make_forecaster
     from hevmpc.sim.simulator import simulate
 
     vehicle = vehicle or Vehicle.default()
     full = is_full(vehicle)
     features = config.features or default_features(config.horizon, full)
-    # labels that are a function of the network's inputs: without the full operation's integral
-    # SOC feedback on lambda, whose state the network does not see (and the SOC resets would wind)
-    settings = default_nmpc_settings()
-    settings = settings.model_copy(
-        update={"full": settings.full.model_copy(update={"lambda_integral_gain": 0.0})}
-    )
+    settings = labelling_nmpc_settings()
     nmpc = NmpcPolicy(
         vehicle,
         horizon=config.horizon,

@@ -74,13 +74,29 @@ class Expert:
     """The forecast's predictor folder (None: the shipped one)."""
 
 
-def nmpc_sample(step: Any, horizon: int) -> tuple[NDArray[np.float64], str, float]:
-    """The sample of one NMPC step (``NmpcStep``): its optimal sequence (NaN when there is no
-    solution), status and solve time in us, as ``hevmpc.data.collect`` records a solve."""
+def nmpc_sample(step: Any, horizon: int) -> tuple[NDArray[np.float64], str, float, NDArray[np.float64]]:
+    """The sample of one NMPC step (``NmpcStep``) as a collection records a solve: its optimal
+    sequence (NaN when there is no solution), status, solve time in us and, in full operation,
+    the plan's engine state over the horizon (1 on; NaN in the paper operation)."""
+    on = np.full(horizon, np.nan) if step.schedule is None else np.asarray(step.schedule, dtype=float)
     solution = step.solution
     if solution is None:
-        return np.full(horizon, np.nan), str(step.reason), 0.0
-    return np.asarray(solution.u, dtype=float), str(solution.status), float(solution.solve_time_s * 1e6)
+        return np.full(horizon, np.nan), str(step.reason), 0.0, on
+    return np.asarray(solution.u, dtype=float), str(solution.status), float(solution.solve_time_s * 1e6), on
+
+
+def labelling_nmpc(expert: Expert) -> Any:
+    """The expert's NMPC with the labelling settings (``labelling_nmpc_settings``): the NMPC
+    that collected the dataset."""
+    from hevmpc.policies.nmpc import NmpcPolicy
+    from hevmpc.policies.nmpc_settings import labelling_nmpc_settings
+
+    return NmpcPolicy(
+        expert.vehicle,
+        horizon=expert.horizon,
+        equivalence_factor=expert.equivalence_factor,
+        settings=labelling_nmpc_settings(),
+    )
 
 
 class _Labelled(Policy):
@@ -95,7 +111,9 @@ class _Labelled(Policy):
         self.nmpc = nmpc
         self.extract = FeatureExtractor(features)
         self.n_features = len(features)
-        self.rows: list[tuple[int, NDArray[np.float64], NDArray[np.float64], str, float]] = []
+        self.rows: list[
+            tuple[int, NDArray[np.float64], NDArray[np.float64], str, float, NDArray[np.float64]]
+        ] = []
 
     @property
     def preview_steps(self) -> int:
@@ -108,8 +126,10 @@ class _Labelled(Policy):
 
     def decide(self, obs: Observation) -> Decision:
         if obs.moving and obs.demand_torque_nm > 0:
-            u, status, solve_us = nmpc_sample(self.nmpc.step(obs), self.nmpc.horizon)
-            self.rows.append((obs.step, self.extract(obs, np.empty(self.n_features)), u, status, solve_us))
+            u, status, solve_us, on = nmpc_sample(self.nmpc.step(obs), self.nmpc.horizon)
+            self.rows.append(
+                (obs.step, self.extract(obs, np.empty(self.n_features)), u, status, solve_us, on)
+            )
         return self.learner.decide(obs)
 
 
@@ -130,23 +150,18 @@ class Rollout:
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
     """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks) and rows."""
-    from hevmpc.policies.neural import NeuralPolicy
-    from hevmpc.policies.nmpc import NmpcPolicy
+    from hevmpc.policies.neural_full import dnn_policy
     from hevmpc.preview import make_forecaster
     from hevmpc.sim.simulator import simulate
 
     e = job.expert
-
-    def nmpc() -> NmpcPolicy:
-        return NmpcPolicy(e.vehicle, horizon=e.horizon, equivalence_factor=e.equivalence_factor)
-
     policy: Policy
     if job.policy_dir is None:
-        policy = nmpc()
-    else:
-        policy = NeuralPolicy(e.vehicle, policy_dir=job.policy_dir, horizon=e.horizon)
+        policy = labelling_nmpc(e)
+    else:  # the paper operation's network or the full operation's (mode and split) as deployed
+        policy = dnn_policy(e.vehicle, job.policy_dir, horizon=e.horizon)
         if job.label:
-            policy = _Labelled(policy, nmpc(), job.features)
+            policy = _Labelled(policy, labelling_nmpc(e), job.features)
     preview = make_forecaster(e.preview, e.predictor) or "perfect"
     trajectory = simulate(job.drive, policy, soc0=job.soc0, horizon=e.horizon, preview=preview)
     summary = trajectory.summary()
@@ -179,10 +194,16 @@ def run_rollouts(jobs: list[Rollout], workers: int) -> list[tuple[dict[str, Any]
 
 
 def rollout_frame(
-    features: Sequence[str], horizon: int, round_index: int, results: list[tuple[dict[str, Any], list[Any]]]
+    features: Sequence[str],
+    horizon: int,
+    round_index: int,
+    results: list[tuple[dict[str, Any], list[Any]]],
+    full: bool = False,
 ) -> pd.DataFrame:
     """The labelled samples of one round's rollouts in the dataset's layout (``episode``:
-    EPISODE_BASE x round + rollout index)."""
+    EPISODE_BASE x round + rollout index; in ``full`` operation also the plan's engine state)."""
+    from hevmpc.learn.dataset import engine_names
+
     frames = []
     for i, (summary, rows) in enumerate(results):
         n = len(rows)
@@ -195,6 +216,10 @@ def rollout_frame(
             status=[r[3] for r in rows],
             solve_us=[r[4] for r in rows],
         )
+        if full:
+            on = np.array([r[5] for r in rows], dtype=float).reshape(n, horizon)
+            for j, name in enumerate(engine_names(horizon)):
+                frame[name] = on[:, j]
         frame.insert(2, "episode", EPISODE_BASE * round_index + i)
         frame.insert(3, "soc0", summary["soc0"])
         frames.append(frame)
@@ -208,8 +233,16 @@ def aggregate(dataset: Dataset, frames: Sequence[pd.DataFrame]) -> Dataset:
     extra = pd.concat(frames, ignore_index=True)
     extra = extra[extra["status"].astype(str) == STATUS_OK]
     features = list(dataset.features)
+    engine = None
+    if dataset.engine_targets is not None:
+        from hevmpc.learn.dataset import engine_names
+
+        engine = np.vstack(
+            [dataset.engine_targets, extra[engine_names(dataset.horizon)].to_numpy(dtype=np.float64)]
+        )
     return replace(
         dataset,
+        engine_targets=engine,
         inputs=np.vstack([dataset.inputs, extra[features].to_numpy(dtype=np.float64)]),
         targets=np.vstack([dataset.targets, extra[output_names(dataset.horizon)].to_numpy(dtype=np.float64)]),
         drive_id=np.concatenate([dataset.drive_id, extra["drive_id"].astype(str).to_numpy(dtype=object)]),
@@ -269,6 +302,32 @@ def _open_scratch(scratch: Path, identity: dict[str, Any]) -> None:
         _write_json(marker, identity)
 
 
+Fixed = dict[str, tuple[int, ...]]
+"""Each network's hidden layers (``split``; in full operation also ``mode``)."""
+
+
+def hidden_layers(policy_dir: Path) -> Fixed:
+    """The hidden layers of a policy folder's networks: ``split`` (the policy's) and, in full
+    operation, ``mode`` (``mode/``)."""
+    from hevmpc.policies.neural_full import MODE_DIR
+
+    def read(folder: Path) -> tuple[int, ...]:
+        return tuple(int(n) for n in json.loads((folder / "policy.json").read_text())["hidden_layers"])
+
+    fixed = {"split": read(policy_dir)}
+    if (policy_dir / MODE_DIR).is_dir():
+        fixed["mode"] = read(policy_dir / MODE_DIR)
+    return fixed
+
+
+def with_structure(config: TrainConfig, hidden: Sequence[int]) -> TrainConfig:
+    """``config`` training exactly the structure ``hidden`` (no search)."""
+    structure = config.structure.model_copy(
+        update={"initial_hidden": tuple(hidden), "growth_step": tuple(0 for _ in hidden), "max_growth": 0}
+    )
+    return config.model_copy(update={"structure": structure})
+
+
 @dataclass
 class DaggerOutcome:
     """The last round's policy folder (in the scratch), the aggregated data and the rounds."""
@@ -286,15 +345,17 @@ def run_dagger(
     expert: Expert,
     scratch: Path,
     *,
-    train: Callable[[Dataset, TrainConfig, dict[str, list[str]] | None, str], Any],
+    train: Callable[[Dataset, TrainConfig, dict[str, list[str]] | None, str, Fixed | None], Any],
     write: Callable[[Path, Dataset, TrainConfig, Any], None],
     log: Callable[[str], None] | None = None,
 ) -> DaggerOutcome:
     """K = ``config.dagger.rounds`` rounds after the first training, kept in ``scratch``.
 
-    ``train(dataset, config, split_drives, label)`` trains (``train_network``) and ``write(dir,
-    dataset, config, result)`` writes a policy folder (``write_policy``); passed in so that this
-    module needs no torch."""
+    ``train(dataset, config, split_drives, label, fixed)`` trains (``train_network``; the full
+    operation's two networks) and ``write(dir, dataset, config, result)`` writes a policy folder
+    (``write_policy``); passed in so that this module needs no torch. ``fixed`` is None in round
+    0 (the structure search) and after it each network's hidden layers as round 0 chose them
+    (``hidden_layers``)."""
     from hevmpc.learn.train import split_of
 
     say = log or (lambda _line: None)
@@ -329,7 +390,8 @@ def run_dagger(
     split_drives = split_of(dataset, config).drives
     rounds: list[dict[str, Any]] = []
     labels: list[pd.DataFrame] = []
-    structure = config
+    fixed: Fixed | None = None
+    full = dataset.engine_targets is not None
     data = dataset
     for r in range(k + 1):
         folder = scratch / f"round-{r:02d}"
@@ -344,10 +406,10 @@ def run_dagger(
             if not (policy_dir / "policy.json").exists():
                 shutil.rmtree(folder, ignore_errors=True)
                 folder.mkdir(parents=True)
-                result = train(data, structure, split_drives, f"training, DAgger round {r}/{k}")
+                result = train(data, config, split_drives, f"training, DAgger round {r}/{k}", fixed)
                 tmp = folder / f".{POLICY_SUBDIR}.tmp-{os.getpid()}"
                 tmp.mkdir()
-                write(tmp, data, structure, result)
+                write(tmp, data, config if fixed is None else with_structure(config, fixed["split"]), result)
                 os.replace(tmp, policy_dir)
             trained_s = time.perf_counter() - t0
             meta = json.loads((policy_dir / "policy.json").read_text())
@@ -362,7 +424,7 @@ def run_dagger(
             )
             added = 0
             if label:
-                frame = rollout_frame(dataset.features, dataset.horizon, r + 1, results)
+                frame = rollout_frame(dataset.features, dataset.horizon, r + 1, results, full)
                 tmp_file = folder / f".{LABELS_FILE}.tmp-{os.getpid()}"
                 frame.to_parquet(tmp_file, index=False)
                 os.replace(tmp_file, folder / LABELS_FILE)
@@ -372,6 +434,11 @@ def run_dagger(
                 "samples": data.n_samples,
                 "samples_labelled": added,
                 "hidden_layers": meta["hidden_layers"],
+                **{
+                    f"{net}_hidden_layers": list(h)
+                    for net, h in hidden_layers(policy_dir).items()
+                    if net != "split"
+                },
                 "validation_mse": meta["validation_error"],
                 "test_mse": meta["test_error"],
                 **gap([s for s, _ in results], nmpc),
@@ -397,19 +464,8 @@ def run_dagger(
         rounds.append(record)
         if r < k:
             labels.append(pd.read_parquet(folder / LABELS_FILE))
-        if r == 0:  # later rounds retrain the structure the first training chose
-            hidden = record["hidden_layers"]
-            structure = config.model_copy(
-                update={
-                    "structure": config.structure.model_copy(
-                        update={
-                            "initial_hidden": tuple(hidden),
-                            "growth_step": tuple(0 for _ in hidden),
-                            "max_growth": 0,
-                        }
-                    )
-                }
-            )
+        if r == 0:  # later rounds retrain the structures the first training chose
+            fixed = hidden_layers(policy_dir)
     return DaggerOutcome(
         policy_dir=scratch / f"round-{k:02d}" / POLICY_SUBDIR, dataset=data, rounds=rounds, nmpc=nmpc
     )

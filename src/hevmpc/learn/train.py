@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from hevmpc.cycles.cycle import Cycle
 from hevmpc.errors import InputError
 from hevmpc.learn.config import TrainConfig, load_train_config
-from hevmpc.learn.dagger import Expert
+from hevmpc.learn.dagger import Expert, with_structure
 from hevmpc.learn.dataset import Dataset, Split, split_by_drive
 from hevmpc.policies.features import paper_features, parse_features
 from hevmpc.policies.network import POLICY_JSON, Network, minmax_normalisation
@@ -208,12 +208,6 @@ def train_policy(
             raise InputError(f"--dagger {dagger}: must be a non-negative number of rounds")
         settings = settings.with_dagger(dagger)
     dataset = load_dataset(data)
-    if dataset.engine_targets is not None:  # full operation: a mode network beside the split's
-        if dagger:  # asked for; the configured default rounds are the paper operation's
-            raise InputError(
-                f"{data}: a full-operation dataset (engine state): DAgger runs in the paper operation only"
-            )
-        return _train_full(dataset, settings.with_dagger(0), out, force, progress)
     if settings.dagger.rounds > 0 and drives is None and dagger is None:
         # the settings' default K needs drives, which a dataset does not hold: the plain training
         if log is not None:
@@ -223,6 +217,8 @@ def train_policy(
         return _train_with_dagger(
             dataset, settings, out, force, progress, drives, lambda_file, vehicle, work_dir, log
         )
+    if dataset.engine_targets is not None:  # full operation: a mode network beside the split's
+        return _train_full(dataset, settings, out, force, progress)
     with progress_bar(
         training_budget(settings), label="training", unit="epochs", enabled=progress
     ) as advance:
@@ -233,14 +229,31 @@ def train_policy(
     return meta
 
 
-def _train_full(
-    dataset: Dataset, settings: TrainConfig, out: Path, force: bool, progress: bool
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class FullNetworks:
+    """Full operation's two trained networks (``full_networks``) and what they were trained on."""
+
+    split_data: Dataset
+    split: TrainResult
+    mode_data: Dataset
+    mode: TrainResult
+    mode_config: TrainConfig
+    agreement: float
+    """Share of the test rows whose engine state the mode network gets right."""
+
+
+def full_networks(
+    dataset: Dataset,
+    settings: TrainConfig,
+    *,
+    split_drives: dict[str, list[str]] | None = None,
+    fixed: dict[str, tuple[int, ...]] | None = None,
+    on_epoch: Callable[[int], None] | None = None,
+) -> FullNetworks:
     """Full operation (``hevmpc.policies.neural_full``): the split network on the engine-on
     samples, the mode network on the plan's engine state of every sample, the same inputs and
-    structure search; the mode network goes into ``mode/``."""
-    from hevmpc.outputs import atomic_output_dir
-    from hevmpc.policies.neural_full import MODE_DIR, ON_THRESHOLD, SPLIT_TARGET
+    structure search (or each its ``fixed`` hidden layers, ``split`` and ``mode``)."""
+    from hevmpc.policies.neural_full import ON_THRESHOLD
 
     assert dataset.engine_targets is not None
     on = dataset.engine_targets[:, 0] == 1.0
@@ -255,24 +268,43 @@ def _train_full(
     td = dataset.inputs[:, [dataset.features.index(name) for name in demand]]
     split_data = replace(dataset, targets=dataset.targets * td).rows(on)
     mode_data = replace(dataset, targets=dataset.engine_targets)
+    split_config = settings if fixed is None else with_structure(settings, fixed["split"])
+    mode_config = settings if fixed is None else with_structure(settings, fixed["mode"])
+    result = train_network(split_data, split_config, on_epoch=on_epoch, split_drives=split_drives)
+    mode = train_network(mode_data, mode_config, on_epoch=on_epoch, split_drives=split_drives)
+    x_test, y_test = select_inputs(mode_data, mode_config).subset(mode.split.test)
+    agreement = float(np.mean((mode.network.forward(x_test)[:, 0] >= ON_THRESHOLD) == (y_test[:, 0] == 1.0)))
+    return FullNetworks(split_data, result, mode_data, mode, mode_config, agreement)
+
+
+def write_full_policy(folder: Path, settings: TrainConfig, networks: FullNetworks) -> None:
+    """A full-operation policy folder: the split network's, with the mode network in ``mode/``."""
+    from hevmpc.policies.neural_full import MODE_DIR, SPLIT_TARGET
+
+    extra = {
+        "operation": "full",
+        "mode_network": MODE_DIR,
+        "mode_test_agreement": networks.agreement,
+        "split_target": SPLIT_TARGET,
+    }
+    write_policy(folder, networks.split_data, settings, networks.split, extra)
+    (folder / MODE_DIR).mkdir()
+    role = {"role": "engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= 0.5"}
+    write_policy(folder / MODE_DIR, networks.mode_data, networks.mode_config, networks.mode, role)
+
+
+def _train_full(
+    dataset: Dataset, settings: TrainConfig, out: Path, force: bool, progress: bool
+) -> dict[str, Any]:
+    """Full operation without DAgger: ``full_networks`` into ``out``."""
+    from hevmpc.outputs import atomic_output_dir
+
     with progress_bar(
         2 * training_budget(settings), label="training (split, mode)", unit="epochs", enabled=progress
     ) as advance:
-        result = train_network(split_data, settings, on_epoch=advance)
-        mode = train_network(mode_data, settings, on_epoch=advance)
-    x_test, y_test = select_inputs(mode_data, settings).subset(mode.split.test)
-    agreement = float(np.mean((mode.network.forward(x_test)[:, 0] >= ON_THRESHOLD) == (y_test[:, 0] == 1.0)))
+        networks = full_networks(dataset, settings, on_epoch=advance)
     with atomic_output_dir(out, force=force) as tmp:
-        extra = {
-            "operation": "full",
-            "mode_network": MODE_DIR,
-            "mode_test_agreement": agreement,
-            "split_target": SPLIT_TARGET,
-        }
-        write_policy(tmp, split_data, settings, result, extra)
-        (tmp / MODE_DIR).mkdir()
-        role = {"role": "engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= 0.5"}
-        write_policy(tmp / MODE_DIR, mode_data, settings, mode, role)
+        write_full_policy(tmp, settings, networks)
     meta: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())
     return meta
 
@@ -308,13 +340,29 @@ def _train_with_dagger(
         raise InputError("--drives: no drives to roll out on")
     scratch = Path(work_dir) if work_dir is not None else out.with_name(out.name + DAGGER_SUFFIX)
 
-    def train(
-        data: Dataset, config: TrainConfig, split: dict[str, list[str]] | None, label: str
-    ) -> TrainResult:
-        with progress_bar(training_budget(config), label=label, unit="epochs", enabled=progress) as advance:
-            return train_network(data, config, on_epoch=advance, split_drives=split)
+    full = dataset.engine_targets is not None
+    budget = (2 if full else 1) * training_budget(settings)
 
-    outcome = run_dagger(dataset, settings, cycles, expert, scratch, train=train, write=write_policy, log=log)
+    def train(
+        data: Dataset,
+        config: TrainConfig,
+        split: dict[str, list[str]] | None,
+        label: str,
+        fixed: dict[str, tuple[int, ...]] | None,
+    ) -> TrainResult | FullNetworks:
+        with progress_bar(budget, label=label, unit="epochs", enabled=progress) as advance:
+            if full:
+                return full_networks(data, config, split_drives=split, fixed=fixed, on_epoch=advance)
+            structure = config if fixed is None else with_structure(config, fixed["split"])
+            return train_network(data, structure, on_epoch=advance, split_drives=split)
+
+    def write(folder: Path, data: Dataset, config: TrainConfig, result: Any) -> None:
+        if full:
+            write_full_policy(folder, config, result)
+        else:
+            write_policy(folder, data, config, result)
+
+    outcome = run_dagger(dataset, settings, cycles, expert, scratch, train=train, write=write, log=log)
     with atomic_output_dir(out, force=force) as tmp:
         shutil.rmtree(tmp)
         shutil.copytree(outcome.policy_dir, tmp)

@@ -174,6 +174,17 @@ def default_nmpc_settings() -> NmpcSettings:
     return _load(text, "default_nmpc.toml")
 
 
+def labelling_nmpc_settings() -> NmpcSettings:
+    """The packaged settings of the NMPC whose solutions label a dataset (``hevmpc collect``,
+    DAgger): without the full operation's integral SOC feedback on lambda, whose state the network
+    does not see (and a collection's SOC resets would wind), so that the labels are a function of
+    the network's inputs."""
+    settings = default_nmpc_settings()
+    return settings.model_copy(
+        update={"full": settings.full.model_copy(update={"lambda_integral_gain": 0.0})}
+    )
+
+
 def load_nmpc_settings(path: str | Path) -> NmpcSettings:
     """NMPC settings from the TOML file at ``path``."""
     return _load(read_settings_text(path, "NMPC settings"), str(path))
