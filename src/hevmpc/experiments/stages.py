@@ -394,39 +394,28 @@ def _preview(ctx: StageContext) -> dict[str, Any]:
                 rmse[name][kind] = pooled_rmse_mps(forecaster, cycles, horizon)
     traces = _traces_dir(scratch)
     common = _job_inputs(ctx)
-    jobs = [
-        EvalJob(
-            **common,
+    runs = [(name, cycle) for name in c.drive_sets for cycle in sets[name]]
+
+    def job(run: tuple[str, Any], strategy: str, kind: str, variant: str, inputs: dict[str, Any]) -> EvalJob:
+        name, cycle = run
+        return EvalJob(
+            **inputs,
             cycle=cycle,
             drive_set=name,
             strategy=strategy,
             trace_dir=str(traces),
-            variant=f"preview {kind}",
+            variant=variant,
             preview=kind,
             predictor=predictors[kind],
         )
-        for name in c.drive_sets
-        for cycle in sets[name]
-        for strategy in preview_strategies(ctx.config)
-        for kind in c.forecasters
-    ]
-    if "dnn" in preview_strategies(ctx.config):
+
+    strategies = preview_strategies(ctx.config)
+    jobs = [job(r, s, k, f"preview {k}", common) for r in runs for s in strategies for k in c.forecasters]
+    if "dnn" in strategies:
         for kind in c.dnn_trained_on:
-            policy = _forecast_trained_policy(ctx, scratch, kind, predictors[kind])
-            jobs += [
-                EvalJob(
-                    **{**common, "policy_dir": str(policy.resolve())},
-                    cycle=cycle,
-                    drive_set=name,
-                    strategy="dnn",
-                    trace_dir=str(traces),
-                    variant=f"preview {kind} {TRAINED_ON_FORECAST}",
-                    preview=kind,
-                    predictor=predictors[kind],
-                )
-                for name in c.drive_sets
-                for cycle in sets[name]
-            ]
+            policy = str(_forecast_trained_policy(ctx, scratch, kind, predictors[kind]).resolve())
+            variant = f"preview {kind} {TRAINED_ON_FORECAST}"
+            jobs += [job(r, "dnn", kind, variant, {**common, "policy_dir": policy}) for r in runs]
     # kept with the stage (the scratch goes once it is done)
     for kept in (PREDICTORS_DIR, FORECAST_POLICIES_DIR):
         if (scratch / kept).is_dir():
