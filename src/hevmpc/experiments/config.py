@@ -74,6 +74,9 @@ class TrainConfig(_Section):
     ood: Literal["box", "mahalanobis"]
     """The policy's out-of-distribution detector (``default_train.toml`` ``[policy] ood``)."""
     seed: int
+    dagger_rounds: int | None = Field(default=None, ge=0)
+    """DAgger rounds after the first training, on the trained drives (``hevmpc.learn.dagger``);
+    None: ``default_train.toml``'s ``[dagger] rounds`` (1). The quick budget keeps its own."""
 
 
 class EvaluateConfig(_Section):
@@ -229,7 +232,7 @@ class StudyConfig(_Section):
                         "speed_scales": q.collect_speed_scales,
                     }
                 ),
-                "train": self.train.model_copy(update={"quick": q.train_quick}),
+                "train": self.train.model_copy(update={"quick": q.train_quick, "dagger_rounds": None}),
                 "evaluate": self.evaluate.model_copy(update={"standard_cycles": q.standard_cycles}),
                 "pil": self.pil.model_copy(update={"steps": q.pil_steps}),
                 "preview": PreviewConfig(

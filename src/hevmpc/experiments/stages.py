@@ -166,8 +166,8 @@ def _trained(
     ctx: StageContext, data: Path, out: Path, scratch: Path, seed: int | None = None, structure: str = ""
 ) -> dict[str, Any]:
     """The study's network (``[train]``: the structure search or ``structure``'s settings, its
-    inputs, detector and seed (or ``seed``); DAgger as default_train.toml sets it, rolling out on
-    the trained drives, its rounds resumed from ``scratch``) trained on the dataset ``data`` into
+    inputs, detector and seed (or ``seed``); DAgger's ``dagger_rounds``, else as default_train.toml
+    sets them, rolling out on the trained drives, resumed from ``scratch``) trained on ``data`` into
     ``out`` (its settings file beside it); the policy's metadata."""
     from hevmpc.learn.train import train_policy
 
@@ -184,6 +184,7 @@ def _trained(
         features=c.features,
         progress=progress_enabled(ctx.quiet),
         work_dir=scratch / f"dagger_seed{seed}",
+        dagger=c.dagger_rounds,
         drives=ctx.inputs["drives"] / DRIVES_DIR,
         log=None if ctx.quiet else ctx.log,
     )
