@@ -35,17 +35,27 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
 from hevmpc.pil.c_files import c_array, c_double, static_source
-from hevmpc.pil.c_rule import python_rule, rule_files
+from hevmpc.pil.c_rule import python_rule, rule_files, rule_full_files
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc import NmpcPolicy
+from hevmpc.policies.nmpc_full import ScheduleSearch
 from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS
 from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.policies.nmpc_solver import NmpcCodegen
+from hevmpc.vehicle.control_model import ControlModel
+from hevmpc.vehicle.plant import TIME_TOLERANCE_S
 from hevmpc.vehicle.vehicle import Vehicle
 
 CASADI_BASENAME = "pil_nmpc_casadi"
 NMPC_DATA = "pil_nmpc_data.h"
 NMPC_SOURCE = "pil_strategy_nmpc.c"
+NMPC_FULL_DATA = "pil_nmpc_full_data.h"
+NMPC_FULL_SOURCE = "pil_strategy_nmpc_full.c"
+NMPC_FULL_SWITCHES_MAX = 2
+"""``[full] switches`` the C port enumerates (``MAX_SCHEDULES`` in ``pil_strategy_nmpc_full.c``)."""
 PORTED_STAGE_PARAMETERS = (
     "drive_torque_nm",
     "engine_speed_radps",
@@ -68,10 +78,18 @@ def pil_settings(settings: NmpcSettings | None = None) -> NmpcSettings:
     return s.model_copy(update={"jit": False, "sqp": sqp})
 
 
-def python_nmpc(vehicle: Vehicle, settings: NmpcSettings | None = None) -> NmpcPolicy:
+def python_nmpc(
+    vehicle: Vehicle,
+    settings: NmpcSettings | None = None,
+    equivalence_factor: EquivalenceFactor | None = None,
+) -> NmpcPolicy:
     """The Python NMPC policy the C code is generated from and checked against: ``settings``
-    (default: ``default_nmpc.toml``) with ``pil_settings`` applied."""
-    return NmpcPolicy(vehicle, settings=pil_settings(settings), solver="sqp")
+    (default: ``default_nmpc.toml``) with ``pil_settings`` applied, CasADi's ``sqp`` (in full
+    operation too, whose default ``sqp-c`` is the same generated C built in-process), on
+    ``equivalence_factor`` if given (else the policy's own default lambda)."""
+    return NmpcPolicy(
+        vehicle, settings=pil_settings(settings), solver="sqp", equivalence_factor=equivalence_factor
+    )
 
 
 def _generated_casadi(code: NmpcCodegen) -> dict[str, str]:
@@ -130,6 +148,7 @@ def nmpc_data_text(policy: NmpcPolicy) -> str:
 
 #define PIL_NMPC_HORIZON {n}
 #define PIL_NMPC_P {len(STAGE_PARAMETERS)}
+#define PIL_NMPC_NLP_PARAMETERS {nlpsol.sparsity_in("p").numel()}
 #define PIL_NMPC_NX {nx}
 #define PIL_NMPC_NG {ng}
 #define PIL_NMPC_STRIDE {code.stride}
@@ -166,22 +185,121 @@ def nmpc_state_doubles(policy: NmpcPolicy) -> int:
     return 3 + policy.problem.horizon + 2 * code.nx + code.ng
 
 
-def nmpc_files(policy: NmpcPolicy) -> dict[str, str]:
-    """The NMPC's C files: the rule's (its fallback), CasADi's generated solver, its constants, the
-    port. A policy on another solver or with a rescue is refused: the C has only sqp with qrqp."""
+def _check_portable(policy: NmpcPolicy) -> None:
+    """Refuse what the C does not have: other stage parameters, another solver, a rescue."""
     if tuple(STAGE_PARAMETERS) != PORTED_STAGE_PARAMETERS:
         raise RuntimeError(
-            f"NMPC stage parameters are now {STAGE_PARAMETERS}; pil_strategy_nmpc.c fills "
-            f"{PORTED_STAGE_PARAMETERS}: port StageData.from_preview again"
+            f"NMPC stage parameters are now {STAGE_PARAMETERS}; pil_strategy_nmpc.c and "
+            f"pil_strategy_nmpc_full.c fill {PORTED_STAGE_PARAMETERS}: port StageData again"
         )
     solver = policy.solver
     if solver.solver_name != "sqp" or policy.settings.sqp.qpsol != "qrqp":
         raise ValueError("the C NMPC is generated from the sqp solver with qrqp (use python_nmpc)")
     if solver.rescue_name is not None:
         raise ValueError(f"the C NMPC has no {solver.rescue_name} rescue (use python_nmpc: no rescue)")
+
+
+def nmpc_files(policy: NmpcPolicy) -> dict[str, str]:
+    """The NMPC's C files: the rule's (its fallback), CasADi's generated solver, its constants, the
+    port. A policy on another solver or with a rescue is refused: the C has only sqp with qrqp."""
+    _check_portable(policy)
+    if policy.problem.full:
+        raise ValueError("nmpc_files: a full-operation NMPC (use nmpc_full_files)")
     return {
         **rule_files(python_rule(policy.vehicle)),
         **_generated_casadi(solver.codegen()),
         NMPC_DATA: nmpc_data_text(policy),
         NMPC_SOURCE: static_source(NMPC_SOURCE),
+    }
+
+
+# -- full operation ---------------------------------------------------------------------------------
+
+
+def _battery_polynomials(policy: NmpcPolicy) -> ControlModel:
+    """The polynomials of the prediction model's battery, which the screening's SOC step uses: the
+    polynomial model's, or the smooth model's with ``battery = "polynomial"`` (its splines of
+    Vc and R are not ported)."""
+    model = policy.problem.model
+    if isinstance(model, ControlModel):
+        return model
+    if model.voc is not None or model.r_discharge is not None or model.r_charge is not None:
+        raise ValueError(
+            'the C full NMPC screens on the polynomial battery: smooth_model.battery = "spline" is not ported'
+        )
+    return model.polynomial
+
+
+def nmpc_full_data_text(policy: NmpcPolicy) -> str:
+    """``pil_nmpc_full_data.h``: the schedule search's constants (``ScheduleSearch`` of the policy's
+    vehicle, model, lambda and ``[full]`` settings), lambda(SOC), the integral feedback's gain and
+    bound, and the battery polynomials of the screening."""
+    problem, f = policy.problem, policy.settings.full
+    lam = problem.equivalence_factor
+    search = ScheduleSearch(policy.vehicle, problem.model, lam, f.engine_torque_points, f.switches)
+    battery = _battery_polynomials(policy)
+    if f.switches > NMPC_FULL_SWITCHES_MAX:
+        raise ValueError(f"[full] switches = {f.switches}: the C port enumerates at most {NMPC_FULL_SWITCHES_MAX}")
+    return f"""/* pil_nmpc_full_data.h: the full-operation NMPC's schedule search and integral feedback (the
+ * Python policy's: ScheduleSearch, default_nmpc.toml [full], its lambda). Generated by hevmpc.pil;
+ * do not edit. */
+#ifndef PIL_NMPC_FULL_DATA_H
+#define PIL_NMPC_FULL_DATA_H
+
+#define PIL_NMPC_FULL_CANDIDATES {f.candidates}
+#define PIL_NMPC_FULL_SWITCHES {search.switches}
+#define PIL_NMPC_FULL_POINTS {f.engine_torque_points}
+#define PIL_NMPC_FULL_MIN_ON_STEPS {search.min_on_steps}
+#define PIL_NMPC_FULL_MIN_ENGINE_ON_S {c_double(policy.vehicle.params.operation.min_engine_on_s)}
+#define PIL_NMPC_FULL_SAMPLE_TIME_S {c_double(search.dt)}
+#define PIL_NMPC_FULL_TIME_TOLERANCE_S {c_double(TIME_TOLERANCE_S)}
+#define PIL_NMPC_FULL_ACCESSORY_W {c_double(search.accessory_w)}
+#define PIL_NMPC_FULL_START_FUEL_G {c_double(search.start_fuel_g)}
+/* one idling step by the prediction model (an engine on while braking) */
+#define PIL_NMPC_FULL_IDLE_FUEL_G {c_double(search.idle_fuel_g)}
+
+/* lambda(SOC) = lambda0 + kb (SOC - SOC_ref) + ka (SOC - SOC_ref)^2 ({lam.form}), g per unit SOC */
+#define PIL_NMPC_FULL_LAMBDA0 {c_double(lam.lambda0)}
+#define PIL_NMPC_FULL_KB {c_double(lam.kb)}
+#define PIL_NMPC_FULL_KA {c_double(lam.ka)}
+#define PIL_NMPC_FULL_SOC_REF {c_double(lam.soc_ref)}
+/* the integral feedback on lambda: gain (g per unit SOC per SOC x s), bound (g per unit SOC), step (s) */
+#define PIL_NMPC_FULL_INTEGRAL_GAIN {c_double(f.lambda_integral_gain)}
+#define PIL_NMPC_FULL_OFFSET_LIMIT_G {c_double(f.lambda_offset_limit_g)}
+#define PIL_NMPC_FULL_INTEGRAL_DT_S {c_double(problem.sample_time_s)}
+
+/* the screening's SOC step: the prediction model's battery (Eq. 3 on Vc(SOC), R(SOC), highest power first) */
+#define PIL_NMPC_FULL_MODEL_CAPACITY_AS {c_double(battery.capacity_as)}
+#define PIL_NMPC_FULL_MODEL_SAMPLE_TIME_S {c_double(battery.sample_time_s)}
+#define PIL_NMPC_FULL_VOC_TERMS {len(battery.voc_poly)}
+#define PIL_NMPC_FULL_R_DISCHARGE_TERMS {len(battery.r_discharge_poly)}
+#define PIL_NMPC_FULL_R_CHARGE_TERMS {len(battery.r_charge_poly)}
+{c_array("pil_nmpc_full_voc", battery.voc_poly)}
+{c_array("pil_nmpc_full_r_discharge", battery.r_discharge_poly)}
+{c_array("pil_nmpc_full_r_charge", battery.r_charge_poly)}
+/* the engine torques the screening prices: te_lo + (te_hi - te_lo) * unit */
+{c_array("pil_nmpc_full_unit", np.linspace(0.0, 1.0, f.engine_torque_points))}
+#endif /* PIL_NMPC_FULL_DATA_H */
+"""
+
+
+def nmpc_full_state_doubles(policy: NmpcPolicy) -> int:
+    """Doubles of the full C controller's state: has_plan, plan_age, has_guess, has_schedule, the
+    SOC integral, the plan's u(0..N-1) and engine state, the guess and its multipliers."""
+    code = policy.solver.codegen()
+    return 5 + 2 * policy.problem.horizon + 2 * code.nx + code.ng
+
+
+def nmpc_full_files(policy: NmpcPolicy) -> dict[str, str]:
+    """The full-operation NMPC's C files: the full rule's (its last fallback, the plant's rules with
+    it), CasADi's generated solver of the full NLP, its constants, the port."""
+    _check_portable(policy)
+    if not policy.problem.full:
+        raise ValueError("nmpc_full_files: a paper-operation NMPC (use nmpc_files)")
+    return {
+        **rule_full_files(python_rule(policy.vehicle)),
+        **_generated_casadi(policy.solver.codegen()),
+        NMPC_DATA: nmpc_data_text(policy),
+        NMPC_FULL_DATA: nmpc_full_data_text(policy),
+        NMPC_FULL_SOURCE: static_source(NMPC_FULL_SOURCE),
     }

@@ -6,9 +6,9 @@ of them are the controller's own translation units, the message layout, the hori
 closed loop runs with, the Python reference policy and the tolerance of the comparison. The NMPC
 is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``, its model included).
 
-On a full-operation vehicle the rule and the DNN-MPC are their full-operation ports (the
-``[rule.full]`` rule, ``FullNeuralPolicy`` on a full-operation policy folder); the full NMPC
-(schedule search and NLPs) has no port.
+On a full-operation vehicle the three are their full-operation ports (the ``[rule.full]`` rule,
+``FullNeuralPolicy`` on a full-operation policy folder, the NMPC's schedule search with the NLP
+of each screened schedule, on the vehicle's own lambda).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from hevmpc.pil.protocol import Layout, header_text
 from hevmpc.policies.base import Policy
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.neural_full import MODE_DIR, FullNeuralPolicy, is_full_policy
+from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.policies.nmpc_settings import NmpcSettings, default_nmpc_settings
 from hevmpc.sim.simulator import DEFAULT_HORIZON
 from hevmpc.vehicle.vehicle import Vehicle
@@ -69,10 +70,8 @@ def _assemble(
     return Controller(name, files, (MAIN_SOURCE,), sources, layout, python_policy, tolerance, info)
 
 
-NOT_PORTED_FULL = {
-    "nmpc": "the full-operation NMPC (schedule search and one NLP a screened schedule) has no C port yet"
-}
-"""Strategies without a full-operation port, and why."""
+NOT_PORTED_FULL: dict[str, str] = {}
+"""Strategies without a full-operation port, and why (none since the full NMPC's port)."""
 
 
 def not_ported(name: str, vehicle: Vehicle) -> str | None:
@@ -85,8 +84,67 @@ def is_full(vehicle: Vehicle) -> bool:
     return vehicle.params.operation.mode == "full"
 
 
-def _full_controller(name: str, vehicle: Vehicle, policy_dir: Path | None) -> Controller:
-    """The full-operation ports: the rule and the DNN-MPC."""
+def _nmpc_description(nmpc: NmpcPolicy, settings: NmpcSettings, lambda_origin: str) -> dict[str, object]:
+    """What the C NMPC is and is not, for pil.json."""
+    solver = settings.full.solver if nmpc.problem.full else settings.solver
+    rescue = settings.sqp.rescue if solver in ("sqp", "sqp-c") else "none"
+    return {
+        "python_policy": "hevmpc.policies.nmpc.NmpcPolicy, solver sqp (qrqp), rescue none",
+        "solver": "CasADi sqpmethod with qrqp, C by CasADi's CodeGenerator",
+        "model": nmpc.problem.model_name,
+        "horizon": nmpc.horizon,
+        "seed_split_points": nmpc.settings.seed_split_points,
+        "sqp_max_iterations": nmpc.settings.sqp.max_iterations,
+        "lambda_origin": lambda_origin,
+        "rescue": (
+            "none in the settings"
+            if rescue == "none"
+            else f"not in C: the settings' {rescue} rescue of failed SQP steps is a C++ library, "
+            "not generated code; the Python reference runs without it (sqp.rescue = none), so "
+            "such steps fall back on both ends"
+        ),
+        "time_cap": "none in C (the Python policy's max_solve_time_s is not ported)",
+    }
+
+
+def _full_nmpc(vehicle: Vehicle, settings: NmpcSettings) -> Controller:
+    """The full-operation NMPC: schedule screening, the cheapest schedules' NLPs, the integral
+    feedback, on this vehicle's lambda (``hevmpc.dp.study.nmpc_lambda``: derived and cached for a
+    vehicle without a lambda file)."""
+    from hevmpc.dp.study import nmpc_lambda
+
+    lam, origin = nmpc_lambda(vehicle, None)
+    nmpc = c_nmpc.python_nmpc(vehicle, settings, lam)
+    f = nmpc.settings.full
+    info = _nmpc_description(nmpc, settings, origin)
+    info["python_policy"] = "hevmpc.policies.nmpc.NmpcPolicy, full operation, solver sqp (qrqp), rescue none"
+    info |= {
+        "operation": "full",
+        "candidates": f.candidates,
+        "engine_torque_points": f.engine_torque_points,
+        "switches": f.switches,
+        "lambda_integral_gain": f.lambda_integral_gain,
+        "lambda_offset_limit_g": f.lambda_offset_limit_g,
+        "full_solver": (
+            f"the settings' [full] solver {f.solver!r} is CasADi's sqp or its generated C "
+            "(sqp-c): the same NLP and iterations; the Python reference runs CasADi's sqp"
+        ),
+        "sqp_iterations": "summed over the NLPs of a step (one a solved schedule)",
+    }
+    return _assemble(
+        "nmpc",
+        c_nmpc.nmpc_full_files(nmpc),
+        Layout(nmpc.horizon, c_nmpc.nmpc_full_state_doubles(nmpc)),
+        nmpc,
+        NMPC_TOLERANCE,
+        info,
+    )
+
+
+def _full_controller(
+    name: str, vehicle: Vehicle, policy_dir: Path | None, nmpc_settings: NmpcSettings | None
+) -> Controller:
+    """The full-operation ports: the rule, the DNN-MPC and the NMPC."""
     if name == "rule":
         rule = c_rule.python_rule(vehicle)
         return _assemble(
@@ -130,9 +188,7 @@ def _full_controller(name: str, vehicle: Vehicle, policy_dir: Path | None) -> Co
             },
         )
     if name == "nmpc":
-        raise InputError(
-            f"vehicle {vehicle.params.name!r}: {NOT_PORTED_FULL['nmpc']}; choose --strategies rule,dnn"
-        )
+        return _full_nmpc(vehicle, nmpc_settings or default_nmpc_settings())
     raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")
 
 
@@ -142,7 +198,7 @@ def controller(
     """The C controller of strategy ``name`` (rule, dnn or nmpc) with its Python reference policy;
     the full-operation ports on a full-operation vehicle."""
     if is_full(vehicle):
-        return _full_controller(name, vehicle, policy_dir)
+        return _full_controller(name, vehicle, policy_dir, nmpc_settings)
     if name == "rule":
         rule = c_rule.python_rule(vehicle)
         return _assemble(
@@ -180,29 +236,12 @@ def controller(
     if name == "nmpc":
         settings = nmpc_settings or default_nmpc_settings()
         nmpc = c_nmpc.python_nmpc(vehicle, settings)
-        rescue = settings.sqp.rescue if settings.solver == "sqp" else "none"
         return _assemble(
             name,
             c_nmpc.nmpc_files(nmpc),
             Layout(nmpc.horizon, c_nmpc.nmpc_state_doubles(nmpc)),
             nmpc,
             NMPC_TOLERANCE,
-            {
-                "python_policy": "hevmpc.policies.nmpc.NmpcPolicy, solver sqp (qrqp), rescue none",
-                "solver": "CasADi sqpmethod with qrqp, C by CasADi's CodeGenerator",
-                "model": nmpc.problem.model_name,
-                "horizon": nmpc.horizon,
-                "seed_split_points": nmpc.settings.seed_split_points,
-                "sqp_max_iterations": nmpc.settings.sqp.max_iterations,
-                "lambda_origin": nmpc.lambda_origin,
-                "rescue": (
-                    "none in the settings"
-                    if rescue == "none"
-                    else f"not in C: the settings' {rescue} rescue of failed SQP steps is a C++ library, "
-                    "not generated code; the Python reference runs without it (sqp.rescue = none), so "
-                    "such steps fall back on both ends"
-                ),
-                "time_cap": "none in C (the Python policy's max_solve_time_s is not ported)",
-            },
+            _nmpc_description(nmpc, settings, nmpc.lambda_origin),
         )
     raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")

@@ -72,8 +72,16 @@ REPLY_FIELDS: tuple[str, ...] = (
 ENGINE_STATES: tuple[bool | None, ...] = (None, True, False)
 """The reply's ``engine`` code -> ``Decision.engine_on``: 0 as the operation implies (every paper
 controller), 1 on, 2 off (full operation)."""
-REASONS: tuple[str, ...] = ("ok", "non-finite-input", "not-converged", "non-finite", "out-of-bounds")
-"""Why the NMPC fell back, by the reply's ``reason`` code (the Python policy's statuses)."""
+REASONS: tuple[str, ...] = (
+    "ok",
+    "non-finite-input",
+    "not-converged",
+    "non-finite",
+    "out-of-bounds",
+    "no-admissible-schedule",
+)
+"""Why the NMPC fell back, by the reply's ``reason`` code (the Python policy's statuses; the last
+in full operation only)."""
 
 
 @dataclass(frozen=True)

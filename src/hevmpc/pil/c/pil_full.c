@@ -28,19 +28,29 @@ static double clip(double x, double lo, double hi)
     return y > hi ? hi : y;
 }
 
-double pil_full_motor_power(double torque_nm, double speed_radps)
+/* bilinear on a row-major table[i * ny + j] over (xg[i], yg[j]) */
+static double bilinear(const double *xg, int nx, const double *yg, int ny, const double *t, double x, double y)
 {
-    const double *xg = pil_full_motor_speed_radps, *yg = pil_full_motor_torque_nm;
-    const double *t = pil_full_motor_power_w;
-    const int nx = PIL_FULL_MOTOR_SPEEDS, ny = PIL_FULL_MOTOR_TORQUES;
-    double xa = clip(speed_radps, xg[0], xg[nx - 1]);
-    double ya = clip(torque_nm, yg[0], yg[ny - 1]);
+    double xa = clip(x, xg[0], xg[nx - 1]);
+    double ya = clip(y, yg[0], yg[ny - 1]);
     int i = interval(xg, nx, xa), j = interval(yg, ny, ya);
     double tx = (xa - xg[i]) / (xg[i + 1] - xg[i]);
     double ty = (ya - yg[j]) / (yg[j + 1] - yg[j]);
     double top = t[i * ny + j] * (1 - ty) + t[i * ny + j + 1] * ty;
     double bottom = t[(i + 1) * ny + j] * (1 - ty) + t[(i + 1) * ny + j + 1] * ty;
     return top * (1 - tx) + bottom * tx;
+}
+
+double pil_full_motor_power(double torque_nm, double speed_radps)
+{
+    return bilinear(pil_full_motor_speed_radps, PIL_FULL_MOTOR_SPEEDS, pil_full_motor_torque_nm,
+                    PIL_FULL_MOTOR_TORQUES, pil_full_motor_power_w, speed_radps, torque_nm);
+}
+
+double pil_full_engine_fuel_rate(double torque_nm, double speed_radps)
+{
+    return bilinear(pil_full_engine_torque_nm, PIL_FULL_ENGINE_TORQUES, pil_full_engine_speed_radps,
+                    PIL_FULL_ENGINE_SPEEDS, pil_full_engine_fuel_rate_gps, torque_nm, speed_radps);
 }
 
 double pil_full_battery_power(double torque_nm, double speed_radps)

@@ -10,6 +10,8 @@
 
 /* MotorMap.power: the motor's electrical input power in W at (torque Nm, speed rad/s). */
 double pil_full_motor_power(double torque_nm, double speed_radps);
+/* EngineMap.fuel_rate: the engine's fuel rate in g/s at (torque Nm, speed rad/s). */
+double pil_full_engine_fuel_rate(double torque_nm, double speed_radps);
 /* The battery's power with the motor at (torque, speed): its input power plus the accessory load. */
 double pil_full_battery_power(double torque_nm, double speed_radps);
 /* Plant.power_bounds_w: the battery powers that keep the next SOC in bounds, within the limit. */
