@@ -21,6 +21,21 @@ the cheapest of ``seed_split_points`` candidate splits by the model), the accept
 the fallbacks (the rest of the previous plan while the model says it stays feasible, else the
 rule).
 
+In full operation (``nmpc_full_files``) ``c/pil_strategy_nmpc_full.c`` ports
+``NmpcPolicy._step_full`` around the same generated solver, here of the full NLP (the schedule's
+engine state in the stage parameters, ``StageData.for_schedule``; the lambda offset its last
+parameter): standstill (engine off, no solve), ``ScheduleSearch`` (the schedules of at most
+``[full] switches`` switches as the plant makes them, ``admissible_starts``, the screening cost on
+the engine and motor maps with lambda(SOC) plus the offset, NumPy's summation and a stable sort),
+the NLP of the ``candidates`` cheapest from the kept plan's warm start (its multipliers only if
+the schedule's engine state is the plan's one step on; else the stages that differ seeded afresh),
+the cheapest accepted with its starts' and idling fuel, the fallbacks (the plan shifted with its
+engine state if the plant accepts it, else the full rule) and the integral SOC feedback on lambda.
+``pil_nmpc_full_data.h`` holds the search's constants (a ``ScheduleSearch`` built from the
+policy's public vehicle, model, lambda and settings), lambda(SOC), the integral's gain and bound
+and the battery polynomials of the screening's SOC step (the smooth model's spline battery is not
+ported: refused).
+
 Two differences by design, the same in the Python reference (``python_nmpc``):
 
 - no rescue solver: the settings' ``sqp.rescue`` (fatrop or IPOPT re-solving a failed SQP step)

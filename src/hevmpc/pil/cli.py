@@ -32,7 +32,7 @@ def pil_command(
         typer.Option(
             "--strategies",
             help="Comma-separated subset of rule,dnn,nmpc (default: every one with a port for the "
-            "vehicle's operation; full: rule,dnn).",
+            "vehicle's operation: all three, in either operation).",
         ),
     ] = None,
     steps: Annotated[
@@ -53,14 +53,14 @@ def pil_command(
         typer.Option(
             "--vehicle",
             help="Built-in vehicle name (hevmpc vehicle list) or vehicle file (TOML); full: the "
-            "full-operation ports (rule, dnn).",
+            "full-operation ports (rule, dnn, nmpc).",
         ),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="Print nothing on success.")] = False,
 ) -> None:
     """Processor-in-the-loop: rule, DNN-MPC and NMPC as C, timed and counted on the target (on a
-    full-operation vehicle: the full rule and DNN-MPC)."""
+    full-operation vehicle: their full-operation ports)."""
     from hevmpc.cycles.registry import resolve_cycle
     from hevmpc.outputs import atomic_output_dir, check_output_dir
     from hevmpc.pil.controllers import STRATEGIES, controller, not_ported
@@ -123,6 +123,8 @@ def format_report(report: dict) -> str:
             f"{_range(s, 'instructions', '.6g'):>28}"
             f"  {host:>12}  {s['matches_host']} / {s['matches_python']}"
         )
+    for pair, ratio in report.get("instructions_mean_ratio", {}).items():
+        lines.append(f"instructions per step, mean {pair}: {ratio:.4g}")
     for name, why in report.get("not_ported", {}).items():
         lines.append(f"{name:<9}  not run: {why}")
     return "\n".join(lines)

@@ -181,6 +181,7 @@ class StrategyResult:
                 iterations = np.array(
                     [r.reply.iterations for r in records if names[r.reply.source] == "nmpc"]
                 )
+                # full operation: summed over the step's NLPs (one a solved schedule)
                 out |= _stats(iterations.astype(float), "sqp_iterations")
         out["controller"] = self.describe
         return out
@@ -251,6 +252,22 @@ class PilReport:
         """Whether there is a strategy and every one matches its Python policy."""
         return bool(self.strategies) and all(s.matches_python() for s in self.strategies.values())
 
+    def instruction_ratios(self) -> dict[str, float]:
+        """Mean instructions per step of one strategy over another's (``nmpc/dnn``, ``nmpc/rule``,
+        ``dnn/rule``), for the pairs both counted on the same steps (the same run length and
+        ``count_steps``: ``select_steps`` picks the same ones)."""
+        counted = {
+            name: s.counts
+            for name, s in self.strategies.items()
+            if s.counts is not None and s.counts.total.size and s.counts.total.mean() > 0
+        }
+        ratios = {}
+        for a, b in (("nmpc", "dnn"), ("nmpc", "rule"), ("dnn", "rule")):
+            ca, cb = counted.get(a), counted.get(b)
+            if ca is not None and cb is not None and list(ca.steps) == list(cb.steps):
+                ratios[f"{a}/{b}"] = float(np.mean(ca.total) / np.mean(cb.total))
+        return ratios
+
     def to_json(self) -> dict[str, Any]:
         """The content of ``pil.json``: the verdicts, each strategy's summary, how timing and counts work."""
         emulated = self.target != "host"
@@ -262,6 +279,7 @@ class PilReport:
             "matches_host": self.matches_host,
             "matches_python": self.matches_python,
             "strategies": {name: s.summary() for name, s in self.strategies.items()},
+            "instructions_mean_ratio": self.instruction_ratios(),
             "not_ported": dict(self.not_ported),
             "emulated": emulated,
             "timing": TIMING_NOTE[self.target],

@@ -11,7 +11,8 @@ Per strategy:
 
 A controller that crashes or stalls on the target (or the host) is reported as such, with its
 output, and the run goes on with the next strategy. A strategy without a port for the vehicle's
-operation (the NMPC in full operation) is skipped and listed, with why, in ``not_ported``.
+operation (none at present; ``controllers.NOT_PORTED_FULL``) is skipped and listed, with why, in
+``not_ported``.
 """
 
 from __future__ import annotations
