@@ -1,8 +1,9 @@
-"""PIL in full-hybrid operation (issue 16): the full rule and the full DNN-MPC (mode and split
-networks, safety layer, mode logic) as C on the emulated Cortex-A9, in the loop on a full vehicle,
+"""PIL in full-hybrid operation (issue 16): the full rule, the full DNN-MPC (mode and split
+networks, safety layer, mode logic) and the full NMPC (schedule screening, the candidates' NLPs,
+integral feedback, fallbacks) as C on the emulated Cortex-A9, in the loop on a full vehicle,
 equal to the host build and the Python policies in u and in the engine state; the ports equal
-the Python policies on observations across the SOC range and the engine-on times; what has no
-port, or does not fit the vehicle, is refused in one line."""
+the Python policies on observations across the SOC range and the engine-on times (the NMPC on
+its settings' variants too); what does not fit the vehicle is refused in one line."""
 
 from __future__ import annotations
 
@@ -19,18 +20,21 @@ from hevmpc.pil import run_pil, toolchain
 from hevmpc.pil.cli import pil_command
 from hevmpc.pil.controllers import controller
 from hevmpc.pil.process import ControllerProcess
+from hevmpc.pil.protocol import SOURCES
 from hevmpc.pil.run import truncate
 from hevmpc.policies.base import Observation, Preview
 from hevmpc.policies.features import paper_features
 from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural_full import FullNeuralPolicy
+from hevmpc.policies.nmpc import NmpcPolicy
+from hevmpc.policies.nmpc_settings import default_nmpc_settings
 from hevmpc.sim.simulator import preview_windows
 from hevmpc.vehicle.plant import Plant
 from hevmpc.vehicle.registry import resolve_vehicle
 
 pytestmark = pytest.mark.slow  # subprocesses and QEMU: outside make test-fast
 
-STEPS = 150
+STEPS = 200  # the full NMPC first starts the engine after step 150 of UDDS
 needs_arm = pytest.mark.skipif(
     shutil.which("arm-linux-gnueabihf-gcc") is None or shutil.which("qemu-arm") is None,
     reason="needs gcc-arm-linux-gnueabihf and qemu-user (make pil-deps)",
@@ -57,7 +61,7 @@ def report(full_dir, full, tmp_path_factory):
     cycle = truncate(standard_cycle("udds"), STEPS)
     result = run_pil(
         cycle,
-        ["rule", "dnn"],
+        ["rule", "dnn", "nmpc"],
         target="cortex-a9",
         policy_dir=full_dir,
         vehicle=full,
@@ -71,8 +75,9 @@ def report(full_dir, full, tmp_path_factory):
 @needs_arm
 def test_full_controllers_run_on_the_target_and_match_host_and_python(report) -> None:
     result, out = report
-    assert list(result.strategies) == ["rule", "dnn"]
-    for name, s in result.strategies.items():
+    assert list(result.strategies) == ["rule", "dnn", "nmpc"]
+    for name in ("rule", "dnn"):
+        s = result.strategies[name]
         assert s.status == "ok", (name, s.message, s.output)
         assert s.steps == STEPS
         assert s.host_difference() <= 1e-9 and s.python_difference() <= 1e-9, name
@@ -199,7 +204,6 @@ def paper_dir(tmp_path_factory):
 @pytest.mark.parametrize(
     ("vehicle", "strategies", "policy", "message"),
     [
-        ("full", "rule,nmpc", None, "has no C port yet"),
         ("full", "dnn", "paper", "a paper-operation policy"),
         ("paper", "dnn", "full", "needs a full-operation vehicle"),
         ("no-such-vehicle", "rule", None, "unknown vehicle"),
@@ -224,18 +228,117 @@ def test_what_does_not_fit_is_refused_in_one_line(
 
 
 @needs_gcc
-def test_the_full_nmpc_is_skipped_and_listed_and_the_default_is_what_has_a_port(
-    tmp_path, full, full_dir
-) -> None:
-    """The study asks for every strategy: the NMPC has no full-operation port, so it is listed
-    (not_ported, with why) and the rest runs; the command's default is the ported ones."""
+def test_the_study_and_the_command_run_the_full_nmpc(tmp_path, full, full_dir) -> None:
+    """Every strategy has a full-operation port now: none is skipped (``not_ported`` empty), and
+    the command's default on a full vehicle is all three."""
     cycle = truncate(standard_cycle("udds"), 20)
     result = run_pil(cycle, ["rule", "nmpc"], target="host", vehicle=full, count_steps=0)
     data = result.to_json()
-    assert list(data["strategies"]) == ["rule"] and data["operation"] == "full"
-    assert "no C port" in data["not_ported"]["nmpc"] and data["matches_host"] and data["matches_python"]
+    assert list(data["strategies"]) == ["rule", "nmpc"] and data["operation"] == "full"
+    assert data["not_ported"] == {} and data["matches_host"] and data["matches_python"]
+    assert data["strategies"]["nmpc"]["controller"]["operation"] == "full"
     out = tmp_path / "pil"
     pil_command(out=out, policy=full_dir, vehicle="full", target="host", steps=20, count_steps=0, quiet=True)
     saved = json.loads((out / "pil.json").read_text())
-    assert list(saved["strategies"]) == ["rule", "dnn"] and saved["not_ported"] == {}
+    assert list(saved["strategies"]) == ["rule", "dnn", "nmpc"] and saved["not_ported"] == {}
     assert saved["matches_host"] and saved["matches_python"]
+    assert (out / "src" / "nmpc" / "pil_strategy_nmpc_full.c").is_file()
+    assert (out / "src" / "nmpc" / "pil_nmpc_full_data.h").is_file()
+
+
+# -- the full NMPC ------------------------------------------------------------------------------------
+
+
+@needs_arm
+def test_full_nmpc_runs_on_the_target_equal_to_host_and_python(report) -> None:
+    """The full NMPC on the emulated A9: its decisions equal the host build's bit for bit and the
+    Python policy's (CasADi's sqp on the same NLP) within the solvers' tolerance, engine state
+    exactly (measured: bit for bit too); the integral feedback's state is the Python policy's;
+    its instructions are counted, replayed identically, and set against the DNN-MPC's."""
+    result, out = report
+    s = result.strategies["nmpc"]
+    assert s.status == "ok", (s.message, s.output)
+    assert s.steps == STEPS
+    assert s.host_difference() == 0.0 and s.engine_mismatches("host") == 0
+    assert s.python_difference() <= s.tolerance == 1e-6
+    assert s.engine_mismatches("python") == 0
+    assert s.matches_host() and s.matches_python()
+    sources = {SOURCES["nmpc"][r.reply.source] for r in s.policy.records}
+    assert {"nmpc", "standstill"} <= sources
+    assert set(s.policy.engine().tolist()) == {1, 2}  # the engine asked on and off
+    python = s.policy.shadows["python"].policy
+    assert isinstance(python, NmpcPolicy) and python.problem.full
+    # the integral of SOC - SOC_ref carried by the C state (its fifth double) is the Python one's
+    gain = python.settings.full.lambda_integral_gain
+    limit = python.settings.full.lambda_offset_limit_g
+    offset = min(max(gain * s.policy.records[-1].reply.state[4], -limit), limit)
+    assert offset != 0.0 and offset == python.lambda_offset_g
+
+    data = json.loads((out / "pil.json").read_text())
+    assert data["not_ported"] == {} and data["matches_host"] and data["matches_python"]
+    n = data["strategies"]["nmpc"]
+    assert n["instructions_steps"] == 4 and n["instructions_replay_identical"]
+    assert 0 < n["instructions_min"] <= n["instructions_mean"] <= n["instructions_max"]
+    assert n["sqp_iterations_mean"] >= 1 and n["controller"]["candidates"] == 2
+    ratio = data["instructions_mean_ratio"]["nmpc/dnn"]
+    assert ratio == n["instructions_mean"] / data["strategies"]["dnn"]["instructions_mean"] and ratio > 10
+    assert (out / "src" / "nmpc" / "pil_nmpc_casadi.c").is_file()
+    header = (out / "trace_nmpc.csv").read_text().splitlines()[0]
+    assert "engine_target,engine_host,engine_python" in header
+
+
+@needs_gcc
+@pytest.mark.parametrize(
+    ("model", "full_settings"),
+    [
+        ("smooth", {}),
+        ("smooth", {"candidates": 0}),  # the exact enumeration: every schedule's NLP
+        ("smooth", {"switches": 2}),
+        ("polynomial", {"lambda_integral_gain": 0.0}),
+    ],
+)
+def test_full_nmpc_port_equals_the_python_policy(model, full_settings, full, tmp_path) -> None:
+    """On WLTC 3 from the lower to the upper SOC bound, the engine off, just started and past the
+    minimum on-time (the steps in sequence, so the warm starts, the kept plan and the integral
+    carry over as they come): the same u, engine state, fallback and what decided, step after
+    step, through every path (the NLPs, the shifted plan, the rule, standstill, no admissible
+    schedule). Measured bit for bit; asserted to the solvers' tolerance."""
+    base = default_nmpc_settings()
+    settings = base.model_copy(update={"model": model, "full": base.full.model_copy(update=full_settings)})
+    ctrl = controller("nmpc", full, None, settings)
+    built = toolchain.build(
+        toolchain.toolchain("host"), ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources
+    )
+    python = ctrl.python_policy
+    assert isinstance(python, NmpcPolicy)
+    battery = full.params.battery
+    worst, sources, reasons = 0.0, set(), set()
+    with ControllerProcess(
+        [str(built.binary)], ctrl.layout, stderr_path=tmp_path / "stderr", cwd=tmp_path, timeout_s=20
+    ) as process:
+        process.reset()
+        python.reset()
+        for soc in (battery.soc_lower, battery.soc_lower + 2e-4, 0.6, battery.soc_upper - 2e-4, battery.soc_upper):
+            for on_time in (0.0, 1.0, 60.0):
+                for obs in full_observations(full, "wltc3", soc, on_time, ctrl.horizon, every=23):
+                    reply = process.step(ctrl.layout.pack_observation(obs))
+                    step = python.step(obs)
+                    where = (soc, on_time, obs.step)
+                    worst = max(worst, abs(reply.u - step.u))
+                    assert reply.engine_on == step.engine_on, where
+                    assert reply.fallback == step.fallback, where
+                    assert SOURCES["nmpc"][reply.source] == step.source, where
+                    sources.add(step.source)
+                    reasons.add(step.reason)
+    assert worst <= ctrl.tolerance, worst
+    assert sources == {"nmpc", "shifted-plan", "rule", "standstill"}
+    assert "no-admissible-schedule" in reasons
+
+
+def test_the_full_nmpc_port_refuses_what_it_does_not_have(full) -> None:
+    """The screening's SOC step is ported on the battery polynomials: the smooth model's spline
+    battery is refused, not approximated."""
+    base = default_nmpc_settings()
+    spline = base.model_copy(update={"smooth_model": base.smooth_model.model_copy(update={"battery": "spline"})})
+    with pytest.raises(ValueError, match="screens on the polynomial battery"):
+        controller("nmpc", full, None, spline)
