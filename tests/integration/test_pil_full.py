@@ -318,7 +318,8 @@ def test_full_nmpc_port_equals_the_python_policy(model, full_settings, full, tmp
     ) as process:
         process.reset()
         python.reset()
-        for soc in (battery.soc_lower, battery.soc_lower + 2e-4, 0.6, battery.soc_upper - 2e-4, battery.soc_upper):
+        lo, hi = battery.soc_lower, battery.soc_upper
+        for soc in (lo, lo + 2e-4, 0.6, hi - 2e-4, hi):
             for on_time in (0.0, 1.0, 60.0):
                 for obs in full_observations(full, "wltc3", soc, on_time, ctrl.horizon, every=23):
                     reply = process.step(ctrl.layout.pack_observation(obs))
@@ -339,6 +340,7 @@ def test_the_full_nmpc_port_refuses_what_it_does_not_have(full) -> None:
     """The screening's SOC step is ported on the battery polynomials: the smooth model's spline
     battery is refused, not approximated."""
     base = default_nmpc_settings()
-    spline = base.model_copy(update={"smooth_model": base.smooth_model.model_copy(update={"battery": "spline"})})
+    smooth = base.smooth_model.model_copy(update={"battery": "spline"})
+    spline = base.model_copy(update={"smooth_model": smooth})
     with pytest.raises(ValueError, match="screens on the polynomial battery"):
         controller("nmpc", full, None, spline)

@@ -122,7 +122,8 @@ def c_array(name: str, values: Iterable[float], *, infinity: bool = False) -> st
 
 
 def full_data_text(vehicle: Vehicle) -> str:
-    """``pil_full_data.h``: the motor and engine maps, the battery tables and the plant's constants of ``vehicle``."""
+    """``pil_full_data.h``: the motor and engine maps, the battery tables and the plant's
+    constants of ``vehicle``."""
     plant = Plant(vehicle)
     motor, battery, engine = vehicle.motor, vehicle.battery, vehicle.engine
     return f"""/* pil_full_data.h: the plant of full-hybrid operation ({vehicle.params.name}).
