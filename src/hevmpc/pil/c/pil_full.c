@@ -28,8 +28,9 @@ static double clip(double x, double lo, double hi)
     return y > hi ? hi : y;
 }
 
-/* bilinear on a row-major table[i * ny + j] over (xg[i], yg[j]) */
-static double bilinear(const double *xg, int nx, const double *yg, int ny, const double *t, double x, double y)
+/* bilinear on a row-major table[i * ny + j] over (xg[i], yg[j]); always inlined, so that each map's
+ * look-up compiles to the code it had written out (the full rule's and DNN's instruction counts) */
+static inline __attribute__((always_inline)) double bilinear(const double *xg, int nx, const double *yg, int ny, const double *t, double x, double y)
 {
     double xa = clip(x, xg[0], xg[nx - 1]);
     double ya = clip(y, yg[0], yg[ny - 1]);
