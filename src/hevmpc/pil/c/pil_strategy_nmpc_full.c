@@ -11,7 +11,11 @@
  *   cheapest (0: all) from the kept plan's warm start, the cheapest accepted with its starts' and
  *   idling fuel applied; if none is accepted, the kept plan shifted with its engine state if the
  *   plant accepts it and the model says it stays feasible, else the full rule;
- *   then the integral of SOC - SOC_ref, the lambda offset of the next step. */
+ *   then the integral of SOC - SOC_ref, the lambda offset of the next step.
+ * The solver's call, the seed, the guess's shift and the shifted plan's check follow
+ * pil_strategy_nmpc.c's (copied, with the full operation's differences: the schedule's warm
+ * start, the seed's upper SOC bound, the lambda offset), so that the paper port's code stays
+ * untouched. */
 #include <math.h>
 #include <string.h>
 
