@@ -23,6 +23,7 @@ from hevmpc.pil.process import ControllerProcess
 from hevmpc.pil.protocol import SOURCES
 from hevmpc.pil.run import truncate
 from hevmpc.policies.base import Observation, Preview
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.features import paper_features
 from hevmpc.policies.network import Network, random_network
 from hevmpc.policies.neural_full import FullNeuralPolicy
@@ -289,15 +290,17 @@ def test_full_nmpc_runs_on_the_target_equal_to_host_and_python(report) -> None:
 
 @needs_gcc
 @pytest.mark.parametrize(
-    ("model", "full_settings"),
+    ("model", "full_settings", "lambda0"),
     [
-        ("smooth", {}),
-        ("smooth", {"candidates": 0}),  # the exact enumeration: every schedule's NLP
-        ("smooth", {"switches": 2}),
-        ("polynomial", {"lambda_integral_gain": 0.0}),
+        ("smooth", {}, None),
+        ("smooth", {"candidates": 0}, None),  # the exact enumeration: every schedule's NLP
+        ("smooth", {"switches": 2}, None),
+        ("polynomial", {"lambda_integral_gain": 0.0}, None),
+        # charge worth three times the vehicle's lambda: the seed meets the SOC's upper bound
+        ("smooth", {}, -3000.0),
     ],
 )
-def test_full_nmpc_port_equals_the_python_policy(model, full_settings, full, tmp_path) -> None:
+def test_full_nmpc_port_equals_the_python_policy(model, full_settings, lambda0, full, tmp_path) -> None:
     """On WLTC 3 from the lower to the upper SOC bound, the engine off, just started and past the
     minimum on-time (the steps in sequence, so the warm starts, the kept plan and the integral
     carry over as they come): the same u, engine state, fallback and what decided, step after
@@ -305,12 +308,14 @@ def test_full_nmpc_port_equals_the_python_policy(model, full_settings, full, tmp
     schedule). Measured bit for bit; asserted to the solvers' tolerance."""
     base = default_nmpc_settings()
     settings = base.model_copy(update={"model": model, "full": base.full.model_copy(update=full_settings)})
-    ctrl = controller("nmpc", full, None, settings)
+    lam = None if lambda0 is None else EquivalenceFactor("quadratic", lambda0, 0.0, 0.6)
+    ctrl = controller("nmpc", full, None, settings, nmpc_lambda=lam)
     built = toolchain.build(
         toolchain.toolchain("host"), ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources
     )
     python = ctrl.python_policy
     assert isinstance(python, NmpcPolicy)
+    assert lam is None or python.problem.equivalence_factor == lam
     battery = full.params.battery
     worst, sources, reasons = 0.0, set(), set()
     with ControllerProcess(

@@ -21,6 +21,7 @@ from hevmpc.pil import c_dnn, c_nmpc, c_rule
 from hevmpc.pil.c_harness import CONTROLLER_HEADER, CONTROLLER_HEADER_TEXT, MAIN_SOURCE, MAIN_TEXT
 from hevmpc.pil.protocol import Layout, header_text
 from hevmpc.policies.base import Policy
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.neural_full import MODE_DIR, FullNeuralPolicy, is_full_policy
 from hevmpc.policies.nmpc import NmpcPolicy
@@ -107,13 +108,15 @@ def _nmpc_description(nmpc: NmpcPolicy, settings: NmpcSettings, lambda_origin: s
     }
 
 
-def _full_nmpc(vehicle: Vehicle, settings: NmpcSettings) -> Controller:
+def _full_nmpc(vehicle: Vehicle, settings: NmpcSettings, lam: EquivalenceFactor | None) -> Controller:
     """The full-operation NMPC: schedule screening, the cheapest schedules' NLPs, the integral
-    feedback, on this vehicle's lambda (``hevmpc.dp.study.nmpc_lambda``: derived and cached for a
-    vehicle without a lambda file)."""
+    feedback, on ``lam`` or else this vehicle's lambda (``hevmpc.dp.study.nmpc_lambda``: derived
+    and cached for a vehicle without a lambda file)."""
     from hevmpc.dp.study import nmpc_lambda
 
-    lam, origin = nmpc_lambda(vehicle, None)
+    origin = "given"
+    if lam is None:
+        lam, origin = nmpc_lambda(vehicle, None)
     nmpc = c_nmpc.python_nmpc(vehicle, settings, lam)
     f = nmpc.settings.full
     info = _nmpc_description(nmpc, settings, origin)
@@ -142,7 +145,11 @@ def _full_nmpc(vehicle: Vehicle, settings: NmpcSettings) -> Controller:
 
 
 def _full_controller(
-    name: str, vehicle: Vehicle, policy_dir: Path | None, nmpc_settings: NmpcSettings | None
+    name: str,
+    vehicle: Vehicle,
+    policy_dir: Path | None,
+    nmpc_settings: NmpcSettings | None,
+    nmpc_lambda: EquivalenceFactor | None,
 ) -> Controller:
     """The full-operation ports: the rule, the DNN-MPC and the NMPC."""
     if name == "rule":
@@ -188,17 +195,23 @@ def _full_controller(
             },
         )
     if name == "nmpc":
-        return _full_nmpc(vehicle, nmpc_settings or default_nmpc_settings())
+        return _full_nmpc(vehicle, nmpc_settings or default_nmpc_settings(), nmpc_lambda)
     raise InputError(f"unknown PIL strategy {name!r} (known: {', '.join(STRATEGIES)})")
 
 
 def controller(
-    name: str, vehicle: Vehicle, policy_dir: Path | None = None, nmpc_settings: NmpcSettings | None = None
+    name: str,
+    vehicle: Vehicle,
+    policy_dir: Path | None = None,
+    nmpc_settings: NmpcSettings | None = None,
+    *,
+    nmpc_lambda: EquivalenceFactor | None = None,
 ) -> Controller:
     """The C controller of strategy ``name`` (rule, dnn or nmpc) with its Python reference policy;
-    the full-operation ports on a full-operation vehicle."""
+    the full-operation ports on a full-operation vehicle. The NMPC runs on ``nmpc_lambda`` if
+    given, else on its default (paper: the policy's; full: the vehicle's, ``nmpc_lambda``)."""
     if is_full(vehicle):
-        return _full_controller(name, vehicle, policy_dir, nmpc_settings)
+        return _full_controller(name, vehicle, policy_dir, nmpc_settings, nmpc_lambda)
     if name == "rule":
         rule = c_rule.python_rule(vehicle)
         return _assemble(
@@ -235,7 +248,7 @@ def controller(
         )
     if name == "nmpc":
         settings = nmpc_settings or default_nmpc_settings()
-        nmpc = c_nmpc.python_nmpc(vehicle, settings)
+        nmpc = c_nmpc.python_nmpc(vehicle, settings, nmpc_lambda)
         return _assemble(
             name,
             c_nmpc.nmpc_files(nmpc),
