@@ -444,13 +444,20 @@ def _pil(ctx: StageContext) -> dict[str, Any]:
     n = min(c.steps, full.n_steps)
     cycle = Cycle.from_arrays(f"{full.name}-first-{n}s", full.time_s[: n + 1], full.speed_mps[: n + 1])
     strategies = [s for s in ("rule", "dnn", "nmpc") if s in ctx.config.evaluate.strategies]
+    vehicle = study_vehicle(ctx.config)
+    lam = None
+    if "nmpc" in strategies and "dp" in ctx.inputs:  # the study's NMPC: its own lambda
+        from hevmpc.dp.study import nmpc_lambda
+
+        lam, _origin = nmpc_lambda(vehicle, ctx.inputs["dp"] / "lambda.json")
     report = run_pil(
         cycle,
         strategies,
         target=c.target,
         policy_dir=ctx.inputs["train"] / POLICY_DIR if "train" in ctx.inputs else None,
         count_steps=c.count_steps,
-        vehicle=study_vehicle(ctx.config),
+        vehicle=vehicle,
+        nmpc_lambda=lam,
         output_dir=ctx.out_dir,
         progress=progress_enabled(ctx.quiet),
     )
@@ -627,7 +634,7 @@ def study_stages(config: StudyConfig) -> list[Stage]:
         )
         report_inputs.append("preview")
     if config.pil.enabled and strategies & {"rule", "dnn", "nmpc"}:
-        pil_inputs = ("train",) if "dnn" in strategies else ()
+        pil_inputs = tuple(n for n in ("dp", "train") if n in upstream)
         stages.append(
             Stage(
                 "pil",

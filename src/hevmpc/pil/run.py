@@ -32,6 +32,7 @@ from hevmpc.pil.policy import PilPolicy, PolicyShadow, ProcessShadow, Shadow
 from hevmpc.pil.process import ControllerFault, ControllerProcess
 from hevmpc.pil.report import PilReport, StrategyResult
 from hevmpc.pil.toolchain import Build, Toolchain, build, toolchain
+from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.nmpc_settings import NmpcSettings
 from hevmpc.progress import progress_iter
 from hevmpc.sim.simulator import simulate
@@ -103,9 +104,12 @@ def run_pil(
     output_dir: Path | None = None,
     progress: bool = False,
     nmpc_settings: NmpcSettings | None = None,
+    nmpc_lambda: EquivalenceFactor | None = None,
 ) -> PilReport:
     """PIL runs of ``strategies`` on ``cycle``; sources and logs into ``output_dir`` if given.
-    The NMPC is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``).
+    The NMPC is generated from ``nmpc_settings`` (default: ``default_nmpc.toml``) on
+    ``nmpc_lambda`` (default: ``controller``'s: the policy's in the paper operation, the vehicle's
+    in full operation).
 
     ``HEVMPC_PIL_FAULT`` in the environment reaches the target process only (test hook)."""
     names = parse_strategies(list(strategies))
@@ -119,7 +123,9 @@ def run_pil(
     skipped = {name: why for name in names if (why := not_ported(name, vehicle)) is not None}
     # bad input fails here
     controllers = [
-        controller(name, vehicle, policy_dir, nmpc_settings) for name in names if name not in skipped
+        controller(name, vehicle, policy_dir, nmpc_settings, nmpc_lambda=nmpc_lambda)
+        for name in names
+        if name not in skipped
     ]
     report = PilReport(
         target=target,
