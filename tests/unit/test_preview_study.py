@@ -48,6 +48,23 @@ def test_a_bad_forecaster_is_refused_naming_the_key(tmp_path, value, match):
         load_study(path)
 
 
+def test_the_forecast_trained_dnn_needs_its_forecaster_unless_there_is_no_preview(tmp_path):
+    for name in ("default", "full_hybrid"):
+        study = load_study(name)
+        assert study.preview.dnn_trained_on == ["nn"] and study.quick_version().preview.dnn_trained_on == []
+    text = _study_text().replace('dnn_trained_on = ["nn"]', 'dnn_trained_on = ["decay"]', 1)
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=r"preview: .*dnn_trained_on: decay not among the forecasters"):
+        load_study(path)
+    # no forecasters: no preview stage, the forecast-trained network is not asked for
+    path.write_text(
+        _study_text().replace('forecasters = ["constant", "markov", "nn"]', "forecasters = []", 1)
+    )
+    study = load_study(path)
+    assert "preview" not in [s.name for s in study_stages(study)]
+
+
 def test_a_bad_drive_set_is_refused_naming_the_key(tmp_path):
     text = _study_text().replace('drive_sets = ["trained", "untrained"]', 'drive_sets = ["standard"]')
     path = tmp_path / "s.toml"

@@ -125,7 +125,8 @@ class PreviewConfig(_Section):
     dnn_trained_on: list[PreviewKind] = Field(default_factory=list)
     """Forecasts (of ``forecasters``) the DNN is also trained on: the study's collection and
     training again, the NMPC previewing that forecast, and the network run with it (the preview
-    table's "DNN trained on it" rows); [] trains none, as the quick budget does."""
+    table's "DNN trained on it" rows); [] trains none, as the quick budget does, and so does an
+    empty ``forecasters`` (no preview stage); a kind not among non-empty ``forecasters`` is refused."""
 
     @model_validator(mode="after")
     def _check_unique(self) -> PreviewConfig:
@@ -139,7 +140,7 @@ class PreviewConfig(_Section):
             if doubled:
                 raise ValueError(f"{key}: {', '.join(doubled)} listed twice")
         missing = [k for k in self.dnn_trained_on if k not in self.forecasters]
-        if missing:
+        if missing and self.forecasters:  # none: no preview stage, nothing to train for it
             raise ValueError(f"dnn_trained_on: {', '.join(missing)} not among the forecasters")
         return self
 
