@@ -87,6 +87,8 @@ def test_results_cover_every_strategy_and_set(quick_run):
     pil = json.loads((out / "stages" / "pil" / "pil.json").read_text())
     assert pil["target"] == "cortex-a9" and pil["matches_host"] is True
     assert set(pil["strategies"]) == {"rule", "dnn", "nmpc"}
+    # the study's NMPC on the target: the study's own lambda (the dp stage's), not a default one
+    assert pil["strategies"]["nmpc"]["controller"]["lambda_origin"] == "given"
 
 
 def test_rerun_reuses_every_stage(quick_run):
