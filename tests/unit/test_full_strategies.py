@@ -12,7 +12,7 @@ from hevmpc.cycles.registry import resolve_cycle
 from hevmpc.dp.reference import dp_reference
 from hevmpc.errors import InputError
 from hevmpc.policies import make_policy
-from hevmpc.policies.base import Decision, Observation, Preview
+from hevmpc.policies.base import PREVIEW_FIELDS, Decision, Observation, Preview
 from hevmpc.policies.ecms import EcmsPolicy, FullCandidates
 from hevmpc.policies.settings import default_settings
 from hevmpc.sim.simulator import simulate
@@ -20,17 +20,6 @@ from hevmpc.vehicle.registry import resolve_vehicle
 from hevmpc.vehicle.vehicle import Vehicle
 
 STRATEGIES = ("rule", "ecms", "aecms")
-PREVIEW_COLUMNS = (
-    "accel_mps2",
-    "speed_mps",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "motor_max_generator_torque_nm",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-)
 FULL_TOLERANCE_PCT = 0.5
 """How far a run may lie below the full-operation reference: the full DP's grid error (its own
 replay is 0.5 % below its reference on UDDS, docs/dp.md "Full operation")."""
@@ -145,7 +134,7 @@ def cruising(full: Vehicle, *, demand_torque_nm: float, engine_on_time_s: float)
     ``demand_torque_nm``, the engine running for ``engine_on_time_s`` (0: off)."""
     d = full.demand(resolve_cycle("udds"))
     k = int(np.flatnonzero((d.speed_mps > 11.0) & (d.speed_mps < 14.0) & d.moving)[0])
-    row = {name: float(getattr(d, name)[k]) for name in PREVIEW_COLUMNS}
+    row = {name: float(getattr(d, name)[k]) for name in PREVIEW_FIELDS}
     row["demand_torque_nm"] = demand_torque_nm
     return Observation(
         step=k,

@@ -12,7 +12,7 @@ import pytest
 from hevmpc.cycles.standard import standard_cycle
 from hevmpc.errors import InputError
 from hevmpc.policies import nmpc_compiled
-from hevmpc.policies.base import Decision, Observation, Preview
+from hevmpc.policies.base import PREVIEW_FIELDS, Decision, Observation, Preview
 from hevmpc.policies.features import paper_features
 from hevmpc.policies.network import minmax_normalisation, random_network
 from hevmpc.policies.neural import BACKEND_ENV, NeuralPolicy
@@ -28,17 +28,6 @@ ALL_FEATURES = [
     *(f"speed_{i}" for i in range(HORIZON)),
 ]
 """The default study's 32 inputs (``hevmpc.data.collect.default_features``)."""
-WINDOW_FIELDS = (
-    "accel_mps2",
-    "speed_mps",
-    "demand_torque_nm",
-    "motor_speed_radps",
-    "engine_speed_radps",
-    "motor_max_generator_torque_nm",
-    "engine_max_torque_nm",
-    "motor_max_torque_nm",
-    "moving",
-)
 
 
 def _ranges(features: list[str], soc_range: tuple[float, float]) -> np.ndarray:
@@ -116,7 +105,7 @@ def random_observations(vehicle, n: int, seed: int):
         "motor_speed_radps": rng.uniform(0.0, 600.0, (n, HORIZON)),
         "engine_speed_radps": rng.uniform(0.0, 600.0, (n, HORIZON)),
     }
-    for name in WINDOW_FIELDS[5:]:
+    for name in PREVIEW_FIELDS[5:]:
         windows[name] = np.ones((n, HORIZON))
     nan_rows = rng.random(n) < 0.03
     windows["accel_mps2"][nan_rows, rng.integers(0, HORIZON, nan_rows.sum())] = math.nan
