@@ -19,7 +19,14 @@ from hevmpc.learn.train import train_policy
 from hevmpc.policies import make_policy
 from hevmpc.policies.network import random_network
 from hevmpc.policies.neural import NeuralPolicy
-from hevmpc.policies.neural_full import MODE_DIR, FullNeuralPolicy
+from hevmpc.policies.neural_full import (
+    MODE_DIR,
+    MODE_THRESHOLDS_KEY,
+    START_AT,
+    STOP_BELOW,
+    FullNeuralPolicy,
+    policy_mode_thresholds,
+)
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
 from hevmpc.vehicle.vehicle import Vehicle
@@ -73,6 +80,34 @@ def test_a_full_policy_needs_a_full_vehicle(tmp_path, full):
     assert isinstance(make_policy("dnn", full, policy_dir=folder), FullNeuralPolicy)
 
 
+def test_mode_thresholds_decide_the_engine_state(tmp_path, full, urban):
+    """The thresholds move the engine state the networks' scores give, in either back end, and
+    come from the policy's own policy.json unless given."""
+    folder = random_full_policy(tmp_path, full, 1)
+    engine_on = {}
+    for thresholds in ((-1e9, -1e9), (1e9, 1e9)):
+        traces = [
+            simulate(urban, FullNeuralPolicy(full, folder, backend=b, mode_thresholds=thresholds), soc0=0.6)
+            for b in ("numpy", "auto")
+        ]
+        assert np.array_equal(traces[0]["engine_on"], traces[1]["engine_on"])
+        assert np.allclose(traces[0]["u"], traces[1]["u"], rtol=0, atol=1e-9)  # C and NumPy sums
+        engine_on[thresholds] = int(traces[0]["engine_on"].sum())
+    assert engine_on[(1e9, 1e9)] < engine_on[(-1e9, -1e9)]
+    assert (FullNeuralPolicy(full, folder).start_at, FullNeuralPolicy(full, folder).stop_below) == (
+        START_AT,
+        STOP_BELOW,
+    )
+    meta = json.loads((folder / "policy.json").read_text())
+    meta[MODE_THRESHOLDS_KEY] = {"start_at": 0.8, "stop_below": 0.85, "grid": []}
+    (folder / "policy.json").write_text(json.dumps(meta))
+    policy = FullNeuralPolicy(full, folder)
+    assert (policy.start_at, policy.stop_below) == (0.8, 0.85)
+    assert policy.describe()["mode_network"]["stop_below"] == 0.85
+    with pytest.raises(InputError, match="mode_thresholds"):
+        policy_mode_thresholds({MODE_THRESHOLDS_KEY: {"start_at": 0.8}})
+
+
 def test_paper_policies_stay_paper(tmp_path, full):
     folder = random_full_policy(tmp_path, full, 5)
     import shutil
@@ -113,6 +148,7 @@ def test_collect_and_train_in_full_operation(tmp_path, full):
     )
     rounds = meta["dagger"]["per_round"]
     assert meta["operation"] == "full" and [r["round"] for r in rounds] == [0, 1]
+    assert MODE_THRESHOLDS_KEY not in meta  # --quick calibrates no thresholds
     assert rounds[1]["samples"] > rounds[0]["samples"] == data.n_samples
     mode_meta = json.loads((tmp_path / "dagger" / MODE_DIR / "policy.json").read_text())
     assert mode_meta["training_data"]["samples"] == rounds[1]["samples"]
@@ -137,8 +173,9 @@ def test_dagger_labels_full_operation_as_the_collection_does(tmp_path, full):
     expert = dagger_expert(dataset, full, None)
     assert labelling_nmpc(expert).settings.full.lambda_integral_gain == 0.0
     settings = default_train_config().quick_variant().with_dagger(1)
+    grid = {"calibrate_mode": True, "mode_start_at": [START_AT, 2.0], "mode_stop_below": [STOP_BELOW]}
     settings = settings.model_copy(
-        update={"dagger": settings.dagger.model_copy(update={"dp_reference": False})}
+        update={"dagger": settings.dagger.model_copy(update={"dp_reference": False, **grid})}
     )
     outcome = run_dagger(
         dataset,
@@ -159,6 +196,16 @@ def test_dagger_labels_full_operation_as_the_collection_does(tmp_path, full):
     first, last = outcome.rounds
     assert last["hidden_layers"] == first["hidden_layers"]
     assert last["mode_hidden_layers"] == first["mode_hidden_layers"]
+    # the mode thresholds calibrated on the grid: the policy's own reuse the last round's rollouts,
+    # a start score out of reach (2.0) starts the engine only where the motor cannot drive
+    calibration = outcome.calibration
+    assert calibration is not None
+    own, never = calibration["grid"]
+    assert (own["start_at"], own["stop_below"]) == (START_AT, STOP_BELOW)
+    assert own["fuel_gap_pct"] == last["fuel_gap_pct"] and own["rollouts"] == len(drives)
+    assert never["soc_final_mean"] != own["soc_final_mean"]
+    best = min(calibration["grid"], key=lambda p: (-p["charge_sustaining"], p["fuel_gap_soc_corrected_pct"]))
+    assert (calibration["start_at"], calibration["stop_below"]) == (best["start_at"], best["stop_below"])
 
 
 def test_engine_columns_are_named_by_step():

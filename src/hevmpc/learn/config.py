@@ -139,6 +139,13 @@ class DaggerSettings(_Frozen):
     dp_reference: bool
     """Also report each round's gap against the DP held to each rollout's final SOC (the
     points of ``vs_dp_eq_pct``, the network's less the NMPC's): one DP per rollout."""
+    calibrate_mode: bool
+    """Full operation: after the last round, choose the mode network's thresholds on the grid
+    below by closed-loop rollouts on the same drives and SOCs (``hevmpc.learn.dagger``)."""
+    mode_start_at: list[float] = Field(min_length=1)
+    """Candidate scores at or above which a stopped engine is asked on."""
+    mode_stop_below: list[float] = Field(min_length=1)
+    """Candidate scores below which a running engine (past its minimum on-time) is asked off."""
 
 
 class QuickSettings(_Frozen):
@@ -149,6 +156,8 @@ class QuickSettings(_Frozen):
     trainings_per_structure: int = Field(ge=1)
     dagger_rounds: int = Field(ge=0)
     """DAgger rounds under --quick (at most ``[dagger] rounds``)."""
+    calibrate_mode: bool
+    """The full operation's mode-threshold calibration under --quick (at most ``[dagger]``'s)."""
     max_train_samples: int = Field(ge=1)
     """Training rows kept (evenly spaced) under --quick."""
 
@@ -186,7 +195,11 @@ class TrainConfig(_Frozen):
                 ),
                 "max_train_samples": q.max_train_samples,
                 "dagger": self.dagger.model_copy(
-                    update={"rounds": min(q.dagger_rounds, self.dagger.rounds), "dp_reference": False}
+                    update={
+                        "rounds": min(q.dagger_rounds, self.dagger.rounds),
+                        "dp_reference": False,
+                        "calibrate_mode": q.calibrate_mode and self.dagger.calibrate_mode,
+                    }
                 ),
             }
         )

@@ -15,6 +15,10 @@ would do there:
 2. Every network is also rolled out without labels once trained, so each round reports its
    closed-loop gap: 100 x (fuel of the network / fuel of the NMPC - 1) on the same drives from
    the same SOCs, raw and SOC-corrected (``fuel_kg_soc_corrected``), mean over the rollouts.
+3. Full operation (``[dagger] calibrate_mode``): the last network's mode thresholds are chosen
+   on the ``mode_start_at`` x ``mode_stop_below`` grid by more unlabelled rollouts
+   (``calibrate_mode``); the mode network's score is a regression of a 0/1 target, and where its
+   thresholds sit is a closed-loop question (starts against charge), not a training one.
 
 A DAgger sample keeps its drive's name, so it falls in the split set of that drive: the split
 is the dataset's own (``split_of``, the seed's) in every round, and a drive the dataset does not
@@ -146,6 +150,8 @@ class Rollout:
     features: tuple[str, ...] = ()
     dp_reference: bool = False
     """Also the DP held to the run's own final SOC (``vs_dp_eq_pct``, ``hevmpc.dp.reference``)."""
+    mode_thresholds: tuple[float, float] | None = None
+    """A full-operation network's (start_at, stop_below) in place of its policy's own."""
 
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
@@ -159,7 +165,8 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
     if job.policy_dir is None:
         policy = labelling_nmpc(e)
     else:  # the paper operation's network or the full operation's (mode and split) as deployed
-        policy = dnn_policy(e.vehicle, job.policy_dir, horizon=e.horizon)
+        options = {} if job.mode_thresholds is None else {"mode_thresholds": job.mode_thresholds}
+        policy = dnn_policy(e.vehicle, job.policy_dir, horizon=e.horizon, **options)
         if job.label:
             policy = _Labelled(policy, labelling_nmpc(e), job.features)
     preview = make_forecaster(e.preview, e.predictor) or "perfect"
@@ -172,6 +179,7 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
         "fuel_kg_soc_corrected": summary["fuel_kg_soc_corrected"],
         "soc_final": summary["soc_final"],
         "fallbacks": summary["fallbacks"],
+        "charge_sustaining": summary["charge_sustaining"],
     }
     if job.dp_reference:
         from hevmpc.dp.reference import dp_reference
@@ -336,6 +344,9 @@ class DaggerOutcome:
     dataset: Dataset
     rounds: list[dict[str, Any]]
     nmpc: list[dict[str, Any]]
+    calibration: dict[str, Any] | None = None
+    """Full operation: the mode thresholds chosen after the last round and the grid's figures
+    (``calibrate_mode``); None where none ran."""
 
 
 def run_dagger(
@@ -466,9 +477,93 @@ def run_dagger(
             labels.append(pd.read_parquet(folder / LABELS_FILE))
         if r == 0:  # later rounds retrain the structures the first training chose
             fixed = hidden_layers(policy_dir)
-    return DaggerOutcome(
-        policy_dir=scratch / f"round-{k:02d}" / POLICY_SUBDIR, dataset=data, rounds=rounds, nmpc=nmpc
-    )
+    final = scratch / f"round-{k:02d}" / POLICY_SUBDIR
+    calibration = None
+    if full and d.calibrate_mode and len(d.mode_start_at) * len(d.mode_stop_below) > 1:
+        calibration = calibrate_mode(final, jobs, expert, config, nmpc, rounds[-1], scratch, say)
+    return DaggerOutcome(policy_dir=final, dataset=data, rounds=rounds, nmpc=nmpc, calibration=calibration)
+
+
+CALIBRATION_FILE = "calibration.json"
+
+
+def calibrate_mode(
+    policy_dir: Path,
+    jobs: Sequence[tuple[Cycle, float]],
+    expert: Expert,
+    config: TrainConfig,
+    nmpc: list[dict[str, Any]],
+    last_round: dict[str, Any],
+    scratch: Path,
+    say: Callable[[str], None],
+) -> dict[str, Any]:
+    """The full-operation network's mode thresholds (start_at, stop_below) chosen on the
+    ``[dagger]`` grid by closed-loop rollouts on ``jobs``: the most charge-sustaining rollouts
+    (SAE J1711), then the least fuel (``gap``: against the DP at each run's final SOC where
+    ``dp_reference``, else SOC-corrected against the NMPC). The last round's rollouts stand for
+    the policy's own thresholds; each grid point is kept in ``scratch`` (a rerun resumes)."""
+    from hevmpc.policies.neural_full import policy_mode_thresholds
+
+    d = config.dagger
+    own = policy_mode_thresholds(json.loads((policy_dir / "policy.json").read_text()))
+    folder = scratch / "calibration"
+    folder.mkdir(exist_ok=True)
+    points: list[dict[str, Any]] = []
+    for start_at in d.mode_start_at:
+        for stop_below in d.mode_stop_below:
+            file = folder / f"start-{start_at:g}-stop-{stop_below:g}.json"
+            if file.exists():
+                point = json.loads(file.read_text())
+            else:
+                t0 = time.perf_counter()
+                kept = last_round["rollouts"]
+                if (start_at, stop_below) == own and all("charge_sustaining" in r for r in kept):
+                    results = kept
+                else:
+                    thresholds = (start_at, stop_below)
+                    runs = [
+                        Rollout(
+                            dv,
+                            s,
+                            str(policy_dir),
+                            expert,
+                            dp_reference=d.dp_reference,
+                            mode_thresholds=thresholds,
+                        )
+                        for dv, s in jobs
+                    ]
+                    results = [r for r, _ in run_rollouts(runs, d.workers)]
+                point = {
+                    "start_at": start_at,
+                    "stop_below": stop_below,
+                    "charge_sustaining": int(sum(bool(r["charge_sustaining"]) for r in results)),
+                    "rollouts": len(results),
+                    **gap(results, nmpc),
+                    "seconds": round(time.perf_counter() - t0, 1),
+                }
+                _write_json(file, point)
+            points.append(point)
+            say(
+                f"mode thresholds start {start_at:g} / stop {stop_below:g}: "
+                f"{point['charge_sustaining']}/{point['rollouts']} charge-sustaining, "
+                f"{_calibration_objective(point)[1]} {_calibration_objective(point)[0]:+.3f}"
+            )
+    best = min(points, key=lambda p: (-p["charge_sustaining"], _calibration_objective(p)[0]))
+    say(f"mode thresholds chosen: start {best['start_at']:g} / stop {best['stop_below']:g}")
+    return {
+        "start_at": best["start_at"],
+        "stop_below": best["stop_below"],
+        "rule": "most charge-sustaining rollouts (|NEC| <= 1 %), then the least fuel gap",
+        "grid": points,
+    }
+
+
+def _calibration_objective(point: dict[str, Any]) -> tuple[float, str]:
+    """A grid point's fuel figure and its name: points above the DP at equal final SOC (the
+    network's less the NMPC's) where known, else the SOC-corrected gap to the NMPC in %."""
+    if "vs_dp_eq_gap_points" in point:
+        return float(point["vs_dp_eq_gap_points"]), "vs NMPC, DP eq. points"
+    return float(point["fuel_gap_soc_corrected_pct"]), "vs NMPC SOC-corrected %"
 
 
 def summary(outcome: DaggerOutcome, config: TrainConfig) -> dict[str, Any]:

@@ -368,6 +368,10 @@ def _train_with_dagger(
         shutil.copytree(outcome.policy_dir, tmp)
         meta = json.loads((tmp / POLICY_JSON).read_text())
         meta["dagger"] = summary(outcome, settings)
+        if outcome.calibration is not None:
+            from hevmpc.policies.neural_full import MODE_THRESHOLDS_KEY
+
+            meta[MODE_THRESHOLDS_KEY] = outcome.calibration
         (tmp / POLICY_JSON).write_text(json.dumps(meta, indent=2) + "\n")
     shutil.rmtree(scratch, ignore_errors=True)
     result: dict[str, Any] = json.loads((out / POLICY_JSON).read_text())

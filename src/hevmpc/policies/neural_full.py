@@ -10,7 +10,9 @@ request would cost is visible):
 
 - the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
   (1 on, 0 off; least squares, its output a score): a stopped engine is asked on when its first
-  output is at least ``START_AT``, a running one off below ``STOP_BELOW``;
+  output is at least ``start_at``, a running one off below ``stop_below`` (``policy.json``'s
+  ``mode_thresholds``, which a DAgger training calibrates in closed loop; else ``START_AT``,
+  ``STOP_BELOW``);
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
   only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
   engine charges). The engine-on time input is clamped into its training range.
@@ -70,8 +72,11 @@ MODE_DIR = "mode"
 """The mode network's folder inside a full-operation policy folder."""
 ON_THRESHOLD = 0.5
 """The score that separates on from off in training's agreement figure."""
+MODE_THRESHOLDS_KEY = "mode_thresholds"
+"""``policy.json``'s entry of the mode thresholds a training chose (``start_at``, ``stop_below``)."""
 START_AT = 0.7
-"""A stopped engine is asked on when the mode network's first output is at least this."""
+"""A stopped engine is asked on when the mode network's first output is at least this (a policy
+whose ``policy.json`` names no ``mode_thresholds``)."""
 STOP_BELOW = 0.9
 """A running engine (past its minimum on-time) is asked off when the output is below this. The
 NMPC stops a running engine on 3 % of the steps it could, and there the network's score has a
@@ -94,6 +99,21 @@ _OFF = Decision(0.0, engine_on=False)
 _OUTCOMES = {STANDSTILL: _STANDSTILL, BRAKING: _BRAKING, KEPT_ON: _KEPT_ON, OFF: _OFF}
 
 
+def policy_mode_thresholds(meta: dict[str, object]) -> tuple[float, float]:
+    """(start_at, stop_below) of a full-operation policy's ``policy.json`` (``meta``): its
+    ``mode_thresholds``, else the defaults."""
+    chosen = meta.get(MODE_THRESHOLDS_KEY)
+    if not isinstance(chosen, dict):
+        return START_AT, STOP_BELOW
+    try:
+        start_at, stop_below = float(chosen["start_at"]), float(chosen["stop_below"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(
+            f"policy.json: {MODE_THRESHOLDS_KEY} needs numbers start_at and stop_below ({exc})"
+        ) from None
+    return start_at, stop_below
+
+
 def is_full_policy(policy_dir: str | Path) -> bool:
     """Whether a policy folder holds a full-operation policy (a mode network beside the split)."""
     return (Path(policy_dir) / MODE_DIR).is_dir()
@@ -113,7 +133,10 @@ class FullNeuralPolicy(Policy):
         allow_other_vehicle: bool = False,
         ood: str | None = None,
         backend: str | None = None,
+        mode_thresholds: tuple[float, float] | None = None,
     ) -> None:
+        """``mode_thresholds`` (start_at, stop_below) replaces the policy's own (a calibration's
+        candidates)."""
         super().__init__(vehicle)
         if vehicle.params.operation.mode != "full":
             raise InputError(
@@ -140,7 +163,7 @@ class FullNeuralPolicy(Policy):
         self._rule = rule
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
         self._dt = float(vehicle.sample_time_s)
-        self.start_at, self.stop_below = START_AT, STOP_BELOW
+        self.start_at, self.stop_below = mode_thresholds or policy_mode_thresholds(self.split.network.info)
         self._break_even_s = self._c.break_even_idle_s
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
@@ -326,6 +349,8 @@ class FullNeuralPolicy(Policy):
                 "features": list(self.mode.features),
                 "hidden_layers": self.mode.hidden_layers,
                 "on_threshold": ON_THRESHOLD,
+                "start_at": self.start_at,
+                "stop_below": self.stop_below,
             },
             "out_of_range_fallbacks": self.fallbacks,
             "mode_overrides": self.mode_overrides,
