@@ -37,12 +37,24 @@ shipped ``[aecms.full]`` one (not searched); the rule's parameters are searched 
 with the same objective and NEC constraint (``--rule``); ECMS's s0 is bisected to end UDDS (its
 reference cycle, as in the paper's operation) at the SOC it started from (``--ecms``).
 
+``--vehicle full --oracle`` bounds what the A-ECMS's adaptation of s could ever buy: the oracle
+constant-s ECMS, the full-operation A-ECMS with kp = ki = 0 (s = s0 throughout; the start, stop
+and braking idle shares and the clamp as shipped) with s0 chosen per drive in hindsight. On the
+trained and untrained route drives, udds and wltc3, from SOC 0.6, s0 runs over a coarse grid
+(``ORACLE_S0``, widened while the best point is on its edge), then a fine one around the best
+(``ORACLE_REFINE_STEP``), then bisections where the NEC jumps across J1711's band; every run is
+judged against the full DP held exactly to its own final SOC (``dp_reference``, cached on disk,
+not the interpolated table). Per drive: the s0 of least gap, the s0 of least gap among those that
+end charge-sustaining (|NEC| <= 1 %), the shipped A-ECMS (its PI law) and the DP's own run
+(``make_policy("dp")``, for its starts); a markdown table with the means per set.
+
     .venv/bin/python tools/tune_aecms.py              # tune (about 5 minutes on one core)
     .venv/bin/python tools/tune_aecms.py --evaluate   # evaluate the shipped values
     .venv/bin/python tools/tune_aecms.py --vehicle full [--rule | --ecms]
     .venv/bin/python tools/tune_aecms.py --vehicle full --evaluate   # docs/strategies.md's table
     .venv/bin/python tools/tune_aecms.py --vehicle full --sweep      # the DP's start-cost sweep
     .venv/bin/python tools/tune_aecms.py --vehicle full --strategy-sweep  # ECMS's and A-ECMS's
+    .venv/bin/python tools/tune_aecms.py --vehicle full --oracle     # the oracle constant s
 """
 
 from __future__ import annotations
@@ -662,6 +674,220 @@ def strategy_start_cost_sweep(vehicle: Vehicle) -> None:
             )
 
 
+ORACLE_S0 = np.round(np.arange(2.0, 4.0001, 0.1), 3)
+"""The oracle's coarse grid of s0 (``ORACLE_S0_LIMITS`` bound its widening)."""
+ORACLE_S0_LIMITS = (1.0, 6.0)
+ORACLE_REFINE_STEP = 0.02
+ORACLE_REFINE_POINTS = 4
+"""The fine grid: this many steps of ``ORACLE_REFINE_STEP`` either side of each best coarse s0."""
+ORACLE_BISECTIONS = 10
+"""Bisections of s0 across each change of the NEC's sign with no charge-sustaining end (0.02 / 2^10
+= 2e-5 apart at the end); they stop at the first charge-sustaining run."""
+ORACLE_STANDARD_CYCLES = ("udds", "wltc3")
+
+
+@dataclass(frozen=True)
+class OracleRun:
+    """One full-operation run from SOC 0.6, against the DP held to its own final SOC."""
+
+    s0: float
+    """The constant s (the shipped law's s0 for the shipped A-ECMS)."""
+    fuel_kg: float
+    soc_final: float
+    gap_pct: float
+    """``vs_dp_eq_pct``; nan where the DP cannot reach the run's final SOC."""
+    nec_pct: float
+    starts: int
+    starts_per_km: float
+
+    @property
+    def sustaining(self) -> bool:
+        return abs(self.nec_pct) <= J1711_LIMIT_PCT
+
+
+def oracle_policy(vehicle: Vehicle, s0: float) -> AecmsPolicy:
+    """The full-operation A-ECMS with s held at ``s0`` (kp = ki = 0, the rest as shipped)."""
+    shipped = default_settings().aecms
+    update = {"equivalence_factor": s0, "soc_feedback_gain": 0.0, "soc_integral_gain_per_s": 0.0}
+    return AecmsPolicy(vehicle, shipped.model_copy(update={"full": shipped.full.model_copy(update=update)}))
+
+
+def judged_runs(vehicle: Vehicle, cycle: Cycle, policies: Sequence[tuple[float, Policy]]) -> list[OracleRun]:
+    """Each (s0, policy) driven from SOC 0.6, then the DP held to each run's final SOC (one
+    ``dp_references`` call: the cycle's tables are built once)."""
+    runs = [(s0, simulate(cycle, policy, soc0=SOC_START)) for s0, policy in policies]
+    refs = dp_references(vehicle, cycle, SOC_START, [t.soc_final for _, t in runs])
+    out = []
+    for (s0, t), ref in zip(runs, refs, strict=True):
+        s = t.summary()
+        out.append(
+            OracleRun(
+                s0=s0,
+                fuel_kg=t.fuel_kg,
+                soc_final=t.soc_final,
+                gap_pct=math.nan if ref is None else float(ref.keys(t.fuel_kg)["vs_dp_eq_pct"]),
+                nec_pct=float(s["nec_pct"]),
+                starts=int(s["engine_starts"]),
+                starts_per_km=float(s["engine_starts_per_km"]),
+            )
+        )
+    return out
+
+
+def least_gap(runs: Iterable[OracleRun], sustaining: bool = False) -> OracleRun | None:
+    """The run of least gap (among the charge-sustaining ones if ``sustaining``)."""
+    eligible = [r for r in runs if math.isfinite(r.gap_pct) and (r.sustaining or not sustaining)]
+    return min(eligible, key=lambda r: (r.gap_pct, r.s0)) if eligible else None
+
+
+def oracle_sweep(vehicle: Vehicle, cycle: Cycle) -> dict[float, OracleRun]:
+    """The constant-s runs of one cycle: the coarse grid, widened by its step while a best point
+    lies on its edge, then the fine grid around the best and the best charge-sustaining s0, then
+    bisections where the NEC changes sign between two runs neither of which sustains the charge."""
+    runs: dict[float, OracleRun] = {}
+
+    def drive(s0s: Iterable[float]) -> None:
+        new = sorted({round(float(s0), 6) for s0 in s0s} - set(runs))
+        lo, hi = ORACLE_S0_LIMITS
+        new = [s0 for s0 in new if lo - 1e-9 <= s0 <= hi + 1e-9]
+        for r in judged_runs(vehicle, cycle, [(s0, oracle_policy(vehicle, s0)) for s0 in new]):
+            runs[r.s0] = r
+
+    drive(ORACLE_S0)
+    coarse_step = float(ORACLE_S0[1] - ORACLE_S0[0])
+    while True:
+        edge = min(runs), max(runs)
+        bests = [b for b in (least_gap(runs.values()), least_gap(runs.values(), True)) if b is not None]
+        wider = {b.s0 + (coarse_step if b.s0 == edge[1] else -coarse_step) for b in bests if b.s0 in edge}
+        before = len(runs)
+        drive(wider)
+        if len(runs) == before:
+            break
+    centres = {b.s0 for b in (least_gap(runs.values()), least_gap(runs.values(), True)) if b is not None}
+    drive(
+        c + k * ORACLE_REFINE_STEP
+        for c in centres
+        for k in range(-ORACLE_REFINE_POINTS, ORACLE_REFINE_POINTS + 1)
+    )
+    # the final SOC can jump with s0 (an engine run more or less charges in a block): bisect
+    # every pair of neighbours whose NEC changes sign with neither end charge-sustaining
+    ordered = sorted(runs.values(), key=lambda r: r.s0)
+    brackets = [
+        (a, b)
+        for a, b in itertools.pairwise(ordered)
+        if (a.nec_pct < 0.0) != (b.nec_pct < 0.0) and not (a.sustaining or b.sustaining)
+    ]
+    for a, b in brackets:
+        for _ in range(ORACLE_BISECTIONS):
+            s0 = 0.5 * (a.s0 + b.s0)
+            (mid,) = judged_runs(vehicle, cycle, [(s0, oracle_policy(vehicle, s0))])
+            runs[mid.s0] = mid
+            if mid.sustaining:
+                break
+            a, b = (mid, b) if (mid.nec_pct < 0.0) == (a.nec_pct < 0.0) else (a, mid)
+    return runs
+
+
+@dataclass(frozen=True)
+class OracleRow:
+    """One drive of the oracle's table."""
+
+    name: str
+    oracle: OracleRun
+    """The constant s0 of least gap."""
+    sustaining: OracleRun | None
+    """The constant s0 of least gap that ends at |NEC| <= 1 % (None if no s0 does)."""
+    aecms: OracleRun
+    """The shipped A-ECMS (its PI law)."""
+    dp_starts: int
+    dp_starts_per_km: float
+    """The DP's own run (``make_policy("dp")``, final SOC by its penalty)."""
+
+
+def _cells(run: OracleRun | None, with_s0: bool = True) -> list[str]:
+    if run is None:
+        return ["none", "", "", ""] if with_s0 else ["", "", ""]
+    cells = [f"{run.gap_pct:+.2f}", f"{run.nec_pct:+.2f}", f"{run.starts} ({run.starts_per_km:.2f})"]
+    return [f"{run.s0:.2f}", *cells] if with_s0 else cells
+
+
+def _mean(values: Iterable[float], sign: bool = False) -> str:
+    return f"{np.mean(list(values)):{'+' if sign else ''}.2f}"
+
+
+def oracle_constant_s(vehicle: Vehicle) -> None:
+    """The oracle constant-s ECMS per drive against the shipped A-ECMS and the DP's starts."""
+    t0 = time.perf_counter()
+    sets = {
+        "trained": trained_drive_names(),
+        "untrained": untrained_drive_names(),
+        "standard": list(ORACLE_STANDARD_CYCLES),
+    }
+    shipped_s0 = default_settings().aecms.full.equivalence_factor
+    rows: dict[str, list[OracleRow]] = {}
+    for label, names in sets.items():
+        rows[label] = []
+        for name in names:
+            cycle = resolve_cycle(name)
+            runs = oracle_sweep(vehicle, cycle)
+            for r in sorted(runs.values(), key=lambda r: r.s0):
+                print(
+                    f"  {name} s0 {r.s0:.2f}: fuel {r.fuel_kg * 1e3:7.1f} g, SOC end {r.soc_final:.4f}, "
+                    f"vs DP {r.gap_pct:+6.2f} %, NEC {r.nec_pct:+6.2f} %, starts {r.starts}",
+                    flush=True,
+                )
+            best = least_gap(runs.values())
+            if best is None:
+                sys.exit(f"{name}: no constant-s run has a DP reference")
+            (aecms,) = judged_runs(vehicle, cycle, [(shipped_s0, make_policy("aecms", vehicle))])
+            dp = simulate(cycle, make_policy("dp", vehicle, cycle=cycle, soc0=SOC_START), soc0=SOC_START)
+            summary = dp.summary()
+            row = OracleRow(
+                name,
+                best,
+                least_gap(runs.values(), sustaining=True),
+                aecms,
+                int(summary["engine_starts"]),
+                float(summary["engine_starts_per_km"]),
+            )
+            rows[label].append(row)
+            print(
+                f"{name}: {len(runs)} constant-s runs; best s0 {best.s0:.2f} ({best.gap_pct:+.2f} %), "
+                f"A-ECMS {aecms.gap_pct:+.2f} %  ({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
+    print()
+    print(
+        "| drive | oracle s0 | vs DP % | NEC % | starts (/km) | sustaining s0 | vs DP % | NEC % "
+        "| starts (/km) | A-ECMS vs DP % | NEC % | starts (/km) | DP starts (/km) |"
+    )
+    print("| --- |" + " ---: |" * 12)
+    for row in itertools.chain.from_iterable(rows.values()):
+        cells = [row.name, *_cells(row.oracle), *_cells(row.sustaining), *_cells(row.aecms, with_s0=False)]
+        print("| " + " | ".join([*cells, f"{row.dp_starts} ({row.dp_starts_per_km:.2f})"]) + " |")
+    print()
+    print(
+        "| set (mean per drive) | oracle vs DP % | starts/km | sustaining vs DP % | starts/km "
+        "| A-ECMS vs DP % | starts/km | DP starts/km |"
+    )
+    print("| --- |" + " ---: |" * 7)
+    for label, set_rows in rows.items():
+        sustained = [r.sustaining for r in set_rows if r.sustaining is not None]
+        missing = len(set_rows) - len(sustained)
+        cells = [
+            f"{label} ({len(set_rows)})",
+            _mean((r.oracle.gap_pct for r in set_rows), sign=True),
+            _mean(r.oracle.starts_per_km for r in set_rows),
+            _mean((r.gap_pct for r in sustained), sign=True) + (f" ({missing} none)" if missing else ""),
+            _mean(r.starts_per_km for r in sustained),
+            _mean((r.aecms.gap_pct for r in set_rows), sign=True),
+            _mean(r.aecms.starts_per_km for r in set_rows),
+            _mean(r.dp_starts_per_km for r in set_rows),
+        ]
+        print("| " + " | ".join(cells) + " |")
+    print(f"\n({time.perf_counter() - t0:.0f} s)")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--evaluate", action="store_true", help="evaluate the shipped values")
@@ -673,10 +899,16 @@ def main(argv: list[str] | None = None) -> None:
     group.add_argument(
         "--strategy-sweep", action="store_true", help="full: ECMS's and A-ECMS's start-cost sweep"
     )
+    group.add_argument(
+        "--oracle", action="store_true", help="full: the oracle constant-s ECMS against the A-ECMS"
+    )
     args = parser.parse_args(argv)
     if args.vehicle == "full":
         if args.strategy_sweep:
             strategy_start_cost_sweep(resolve_vehicle("full"))
+            return
+        if args.oracle:
+            oracle_constant_s(resolve_vehicle("full"))
             return
         if args.evaluate or args.sweep:
             (start_cost_sweep if args.sweep else evaluate_full)(resolve_vehicle("full"))
