@@ -808,7 +808,7 @@ def _cells(run: OracleRun | None, with_s0: bool = True) -> list[str]:
     if run is None:
         return ["none", "", "", ""] if with_s0 else ["", "", ""]
     cells = [f"{run.gap_pct:+.2f}", f"{run.nec_pct:+.2f}", f"{run.starts} ({run.starts_per_km:.2f})"]
-    return [f"{run.s0:.2f}", *cells] if with_s0 else cells
+    return [f"{round(run.s0, 5):g}", *cells] if with_s0 else cells
 
 
 def _mean(values: Iterable[float], sign: bool = False) -> str:
@@ -832,8 +832,9 @@ def oracle_constant_s(vehicle: Vehicle) -> None:
             runs = oracle_sweep(vehicle, cycle)
             for r in sorted(runs.values(), key=lambda r: r.s0):
                 print(
-                    f"  {name} s0 {r.s0:.2f}: fuel {r.fuel_kg * 1e3:7.1f} g, SOC end {r.soc_final:.4f}, "
-                    f"vs DP {r.gap_pct:+6.2f} %, NEC {r.nec_pct:+6.2f} %, starts {r.starts}",
+                    f"  {name} s0 {round(r.s0, 5):g}: fuel {r.fuel_kg * 1e3:7.1f} g, "
+                    f"SOC end {r.soc_final:.4f}, vs DP {r.gap_pct:+6.2f} %, NEC {r.nec_pct:+6.2f} %, "
+                    f"starts {r.starts}",
                     flush=True,
                 )
             best = least_gap(runs.values())
@@ -852,8 +853,8 @@ def oracle_constant_s(vehicle: Vehicle) -> None:
             )
             rows[label].append(row)
             print(
-                f"{name}: {len(runs)} constant-s runs; best s0 {best.s0:.2f} ({best.gap_pct:+.2f} %), "
-                f"A-ECMS {aecms.gap_pct:+.2f} %  ({time.perf_counter() - t0:.0f} s)",
+                f"{name}: {len(runs)} constant-s runs; best s0 {round(best.s0, 5):g} "
+                f"({best.gap_pct:+.2f} %), A-ECMS {aecms.gap_pct:+.2f} %  ({time.perf_counter() - t0:.0f} s)",
                 flush=True,
             )
     print()
