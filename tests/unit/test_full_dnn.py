@@ -22,10 +22,8 @@ from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.neural_full import (
     MODE_DIR,
     MODE_THRESHOLDS_KEY,
-    START_AT,
-    STOP_BELOW,
     FullNeuralPolicy,
-    policy_mode_thresholds,
+    ModeThresholds,
 )
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
@@ -85,27 +83,49 @@ def test_mode_thresholds_decide_the_engine_state(tmp_path, full, urban):
     come from the policy's own policy.json unless given."""
     folder = random_full_policy(tmp_path, full, 1)
     engine_on = {}
-    for thresholds in ((-1e9, -1e9), (1e9, 1e9)):
+    for scores in ((-1e9, -1e9), (1e9, 1e9)):
+        thresholds = ModeThresholds(*scores)
         traces = [
             simulate(urban, FullNeuralPolicy(full, folder, backend=b, mode_thresholds=thresholds), soc0=0.6)
             for b in ("numpy", "auto")
         ]
         assert np.array_equal(traces[0]["engine_on"], traces[1]["engine_on"])
         assert np.allclose(traces[0]["u"], traces[1]["u"], rtol=0, atol=1e-9)  # C and NumPy sums
-        engine_on[thresholds] = int(traces[0]["engine_on"].sum())
+        engine_on[scores] = int(traces[0]["engine_on"].sum())
     assert engine_on[(1e9, 1e9)] < engine_on[(-1e9, -1e9)]
-    assert (FullNeuralPolicy(full, folder).start_at, FullNeuralPolicy(full, folder).stop_below) == (
-        START_AT,
-        STOP_BELOW,
-    )
+    # braking: the engine idles on for the share of the break-even time, in either back end (a
+    # network that asks for the engine mostly on)
+    (tmp_path / "on").mkdir()
+    on_mostly = random_full_policy(tmp_path / "on", full, 2, 0.6)
+    idle = {}
+    for share in (0.0, 1.0):
+        traces = [
+            simulate(
+                urban,
+                FullNeuralPolicy(
+                    full, on_mostly, backend=b, mode_thresholds=ModeThresholds(braking_idle_share=share)
+                ),
+                soc0=0.6,
+            )
+            for b in ("numpy", "auto")
+        ]
+        assert np.array_equal(traces[0]["engine_on"], traces[1]["engine_on"])
+        braking = (traces[0]["demand_torque_nm"] <= 0) & (traces[0]["speed_mps"] > 0)
+        idle[share] = int((traces[0]["engine_on"] & braking).sum())
+    assert idle[0.0] < idle[1.0]
+    assert FullNeuralPolicy(full, folder).thresholds == ModeThresholds()
     meta = json.loads((folder / "policy.json").read_text())
-    meta[MODE_THRESHOLDS_KEY] = {"start_at": 0.8, "stop_below": 0.85, "grid": []}
+    meta[MODE_THRESHOLDS_KEY] = {"start_at": 0.8, "stop_below": 0.85, "braking_idle_share": 0.5, "grid": []}
     (folder / "policy.json").write_text(json.dumps(meta))
     policy = FullNeuralPolicy(full, folder)
     assert (policy.start_at, policy.stop_below) == (0.8, 0.85)
-    assert policy.describe()["mode_network"]["stop_below"] == 0.85
-    with pytest.raises(InputError, match="mode_thresholds"):
-        policy_mode_thresholds({MODE_THRESHOLDS_KEY: {"start_at": 0.8}})
+    assert policy.break_even_idle_s == pytest.approx(
+        0.5 * FullNeuralPolicy(full, folder, mode_thresholds=ModeThresholds()).break_even_idle_s
+    )
+    assert policy.describe()["mode_network"]["braking_idle_share"] == 0.5
+    for bad in ({"start_at": "high"}, {"braking_idle_share": 2.0}):
+        with pytest.raises(InputError, match="mode_thresholds"):
+            ModeThresholds.of_policy({MODE_THRESHOLDS_KEY: bad})
 
 
 def test_paper_policies_stay_paper(tmp_path, full):
@@ -129,10 +149,13 @@ def test_collect_and_train_in_full_operation(tmp_path, full):
     # a sample's plan starts with the engine state the NMPC asked for: off means u has no effect
     off = data.engine_targets[:, 0] == 0.0
     assert off.any() and (data.targets[off, 0] == 0.0).all()
-    meta = train_policy(tmp_path / "data", tmp_path / "policy", quick=True)
+    # the mode network's structure fixed apart from the split network's search ([structure] mode_hidden)
+    (tmp_path / "train.toml").write_text("[structure]\nmode_hidden = [4, 4, 2]\n")
+    meta = train_policy(tmp_path / "data", tmp_path / "policy", quick=True, config=tmp_path / "train.toml")
     assert meta["operation"] == "full" and 0.0 <= meta["mode_test_agreement"] <= 1.0
     mode_meta = json.loads((tmp_path / "policy" / MODE_DIR / "policy.json").read_text())
     assert mode_meta["training_data"]["samples"] == data.n_samples
+    assert mode_meta["hidden_layers"] == [4, 4, 2] != meta["hidden_layers"]
     t = simulate(drives[1], make_policy("dnn", full, policy_dir=tmp_path / "policy"), soc0=0.6)
     assert t.summary()["constraint_violations"] == 0
     # DAgger in full operation: the network (mode and split) rolled out, the collection's NMPC
@@ -173,7 +196,13 @@ def test_dagger_labels_full_operation_as_the_collection_does(tmp_path, full):
     expert = dagger_expert(dataset, full, None)
     assert labelling_nmpc(expert).settings.full.lambda_integral_gain == 0.0
     settings = default_train_config().quick_variant().with_dagger(1)
-    grid = {"calibrate_mode": True, "mode_start_at": [START_AT, 2.0], "mode_stop_below": [STOP_BELOW]}
+    default = ModeThresholds()
+    grid = {
+        "calibrate_mode": True,
+        "mode_start_at": [default.start_at, 2.0],
+        "mode_stop_below": [default.stop_below],
+        "mode_braking_idle_share": [default.braking_idle_share],
+    }
     settings = settings.model_copy(
         update={"dagger": settings.dagger.model_copy(update={"dp_reference": False, **grid})}
     )
@@ -201,11 +230,11 @@ def test_dagger_labels_full_operation_as_the_collection_does(tmp_path, full):
     calibration = outcome.calibration
     assert calibration is not None
     own, never = calibration["grid"]
-    assert (own["start_at"], own["stop_below"]) == (START_AT, STOP_BELOW)
+    assert ModeThresholds(own["start_at"], own["stop_below"], own["braking_idle_share"]) == default
     assert own["fuel_gap_pct"] == last["fuel_gap_pct"] and own["rollouts"] == len(drives)
     assert never["soc_final_mean"] != own["soc_final_mean"]
     best = min(calibration["grid"], key=lambda p: (-p["charge_sustaining"], p["fuel_gap_soc_corrected_pct"]))
-    assert (calibration["start_at"], calibration["stop_below"]) == (best["start_at"], best["stop_below"])
+    assert all(calibration[k] == best[k] for k in ("start_at", "stop_below", "braking_idle_share"))
 
 
 def test_engine_columns_are_named_by_step():

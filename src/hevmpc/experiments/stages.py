@@ -147,7 +147,10 @@ def _collected(
 
 def _train(ctx: StageContext) -> dict[str, Any]:
     """The network by the structure search (``[train]``), and one more per ``[ablation] dnn_seeds``
-    on the structure the search chose (``policy_seed<S>``), for the spread over seeds."""
+    on the structure the search chose (``policy_seed<S>``; in full operation each network's), for
+    the spread over seeds."""
+    from hevmpc.policies.neural_full import MODE_DIR
+
     scratch = ctx.work_dir or ctx.out_dir / ".work"
     data = ctx.inputs["collect"] / DATASET_DIR
     policy = _trained(ctx, data, ctx.out_dir / POLICY_DIR, scratch)
@@ -155,8 +158,10 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     if "dagger" in policy:
         summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
     chosen = policy["hyperparameters"]["chosen_neurons"]
+    mode = ctx.out_dir / POLICY_DIR / MODE_DIR / "policy.json"  # full operation: the mode network's own
+    mode_hidden = f"mode_hidden = {json.loads(mode.read_text())['hidden_layers']}\n" if mode.exists() else ""
     for seed in ctx.config.ablation.dnn_seeds:
-        structure = f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n\n"
+        structure = f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n{mode_hidden}\n"
         extra = _trained(ctx, data, ctx.out_dir / f"{POLICY_DIR}_seed{seed}", scratch, seed, structure)
         summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
     return summary

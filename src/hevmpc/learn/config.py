@@ -6,7 +6,7 @@ import functools
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -47,6 +47,9 @@ class StructureSettings(_Frozen):
     """Independent trainings (fresh initial weights) per structure; the best by validation counts."""
     stop_when_no_improvement: bool
     """Stop growing once a structure's best validation error does not beat the best so far."""
+    mode_hidden: tuple[int, ...] | None = None
+    """Full operation: the mode network trains exactly these hidden layers (no search); None:
+    the same search as the split network (a study's extra seeds fix each network's structure)."""
 
     @model_validator(mode="after")
     def _same_depth(self) -> StructureSettings:
@@ -146,6 +149,8 @@ class DaggerSettings(_Frozen):
     """Candidate scores at or above which a stopped engine is asked on."""
     mode_stop_below: list[float] = Field(min_length=1)
     """Candidate scores below which a running engine (past its minimum on-time) is asked off."""
+    mode_braking_idle_share: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(min_length=1)
+    """Candidate shares of the break-even time a running engine idles on through braking."""
 
 
 class QuickSettings(_Frozen):

@@ -16,9 +16,10 @@ would do there:
    closed-loop gap: 100 x (fuel of the network / fuel of the NMPC - 1) on the same drives from
    the same SOCs, raw and SOC-corrected (``fuel_kg_soc_corrected``), mean over the rollouts.
 3. Full operation (``[dagger] calibrate_mode``): the last network's mode thresholds are chosen
-   on the ``mode_start_at`` x ``mode_stop_below`` grid by more unlabelled rollouts
-   (``calibrate_mode``); the mode network's score is a regression of a 0/1 target, and where its
-   thresholds sit is a closed-loop question (starts against charge), not a training one.
+   on the ``mode_start_at`` x ``mode_stop_below`` x ``mode_braking_idle_share`` grid by more
+   unlabelled rollouts (``calibrate_mode``); the mode network's score is a regression of a 0/1
+   target, and where its thresholds sit is a closed-loop question (starts against charge), not a
+   training one; so is how long the engine idles through braking (no samples there).
 
 A DAgger sample keeps its drive's name, so it falls in the split set of that drive: the split
 is the dataset's own (``split_of``, the seed's) in every round, and a drive the dataset does not
@@ -150,8 +151,8 @@ class Rollout:
     features: tuple[str, ...] = ()
     dp_reference: bool = False
     """Also the DP held to the run's own final SOC (``vs_dp_eq_pct``, ``hevmpc.dp.reference``)."""
-    mode_thresholds: tuple[float, float] | None = None
-    """A full-operation network's (start_at, stop_below) in place of its policy's own."""
+    mode_thresholds: Any = None
+    """A full-operation network's ``ModeThresholds`` in place of its policy's own."""
 
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
@@ -479,7 +480,11 @@ def run_dagger(
             fixed = hidden_layers(policy_dir)
     final = scratch / f"round-{k:02d}" / POLICY_SUBDIR
     calibration = None
-    if full and d.calibrate_mode and len(d.mode_start_at) * len(d.mode_stop_below) > 1:
+    if (
+        full
+        and d.calibrate_mode
+        and len(d.mode_start_at) * len(d.mode_stop_below) * len(d.mode_braking_idle_share) > 1
+    ):
         calibration = calibrate_mode(final, jobs, expert, config, nmpc, rounds[-1], scratch, say)
     return DaggerOutcome(policy_dir=final, dataset=data, rounds=rounds, nmpc=nmpc, calibration=calibration)
 
@@ -497,62 +502,68 @@ def calibrate_mode(
     scratch: Path,
     say: Callable[[str], None],
 ) -> dict[str, Any]:
-    """The full-operation network's mode thresholds (start_at, stop_below) chosen on the
-    ``[dagger]`` grid by closed-loop rollouts on ``jobs``: the most charge-sustaining rollouts
-    (SAE J1711), then the least fuel (``gap``: against the DP at each run's final SOC where
-    ``dp_reference``, else SOC-corrected against the NMPC). The last round's rollouts stand for
-    the policy's own thresholds; each grid point is kept in ``scratch`` (a rerun resumes)."""
-    from hevmpc.policies.neural_full import policy_mode_thresholds
+    """The full-operation network's ``ModeThresholds`` (start_at, stop_below, braking idle share)
+    chosen on the ``[dagger]`` grid by closed-loop rollouts on ``jobs``: the most
+    charge-sustaining rollouts (SAE J1711), then the least fuel (``gap``: against the DP at each
+    run's final SOC where ``dp_reference``, else SOC-corrected against the NMPC). The last round's
+    rollouts stand for the policy's own thresholds; each grid point is kept in ``scratch`` (a
+    rerun resumes)."""
+    import itertools
+
+    from hevmpc.policies.neural_full import ModeThresholds
 
     d = config.dagger
-    own = policy_mode_thresholds(json.loads((policy_dir / "policy.json").read_text()))
+    own = ModeThresholds.of_policy(json.loads((policy_dir / "policy.json").read_text()))
     folder = scratch / "calibration"
     folder.mkdir(exist_ok=True)
     points: list[dict[str, Any]] = []
-    for start_at in d.mode_start_at:
-        for stop_below in d.mode_stop_below:
-            file = folder / f"start-{start_at:g}-stop-{stop_below:g}.json"
-            if file.exists():
-                point = json.loads(file.read_text())
+    for start_at, stop_below, share in itertools.product(
+        d.mode_start_at, d.mode_stop_below, d.mode_braking_idle_share
+    ):
+        thresholds = ModeThresholds(start_at, stop_below, share)
+        name = f"start {start_at:g} / stop {stop_below:g} / braking idle {share:g}"
+        file = folder / f"start-{start_at:g}-stop-{stop_below:g}-idle-{share:g}.json"
+        if file.exists():
+            point = json.loads(file.read_text())
+        else:
+            t0 = time.perf_counter()
+            kept = last_round["rollouts"]
+            if thresholds == own and all("charge_sustaining" in r for r in kept):
+                results = kept
             else:
-                t0 = time.perf_counter()
-                kept = last_round["rollouts"]
-                if (start_at, stop_below) == own and all("charge_sustaining" in r for r in kept):
-                    results = kept
-                else:
-                    thresholds = (start_at, stop_below)
-                    runs = [
-                        Rollout(
-                            dv,
-                            s,
-                            str(policy_dir),
-                            expert,
-                            dp_reference=d.dp_reference,
-                            mode_thresholds=thresholds,
-                        )
-                        for dv, s in jobs
-                    ]
-                    results = [r for r, _ in run_rollouts(runs, d.workers)]
-                point = {
-                    "start_at": start_at,
-                    "stop_below": stop_below,
-                    "charge_sustaining": int(sum(bool(r["charge_sustaining"]) for r in results)),
-                    "rollouts": len(results),
-                    **gap(results, nmpc),
-                    "seconds": round(time.perf_counter() - t0, 1),
-                }
-                _write_json(file, point)
-            points.append(point)
-            say(
-                f"mode thresholds start {start_at:g} / stop {stop_below:g}: "
-                f"{point['charge_sustaining']}/{point['rollouts']} charge-sustaining, "
-                f"{_calibration_objective(point)[1]} {_calibration_objective(point)[0]:+.3f}"
-            )
+                runs = [
+                    Rollout(
+                        dv,
+                        s,
+                        str(policy_dir),
+                        expert,
+                        dp_reference=d.dp_reference,
+                        mode_thresholds=thresholds,
+                    )
+                    for dv, s in jobs
+                ]
+                results = [r for r, _ in run_rollouts(runs, d.workers)]
+            point = {
+                "start_at": start_at,
+                "stop_below": stop_below,
+                "braking_idle_share": share,
+                "charge_sustaining": int(sum(bool(r["charge_sustaining"]) for r in results)),
+                "rollouts": len(results),
+                **gap(results, nmpc),
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+            _write_json(file, point)
+        points.append(point)
+        figure, what = _calibration_objective(point)
+        say(
+            f"mode thresholds {name}: {point['charge_sustaining']}/{point['rollouts']} "
+            f"charge-sustaining, {what} {figure:+.3f}"
+        )
     best = min(points, key=lambda p: (-p["charge_sustaining"], _calibration_objective(p)[0]))
-    say(f"mode thresholds chosen: start {best['start_at']:g} / stop {best['stop_below']:g}")
+    chosen = {k: best[k] for k in ("start_at", "stop_below", "braking_idle_share")}
+    say("mode thresholds chosen: " + ", ".join(f"{k} {v:g}" for k, v in chosen.items()))
     return {
-        "start_at": best["start_at"],
-        "stop_below": best["stop_below"],
+        **chosen,
         "rule": "most charge-sustaining rollouts (|NEC| <= 1 %), then the least fuel gap",
         "grid": points,
     }

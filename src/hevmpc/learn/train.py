@@ -269,7 +269,8 @@ def full_networks(
     split_data = replace(dataset, targets=dataset.targets * td).rows(on)
     mode_data = replace(dataset, targets=dataset.engine_targets)
     split_config = settings if fixed is None else with_structure(settings, fixed["split"])
-    mode_config = settings if fixed is None else with_structure(settings, fixed["mode"])
+    mode_hidden = settings.structure.mode_hidden if fixed is None else fixed["mode"]
+    mode_config = settings if mode_hidden is None else with_structure(settings, mode_hidden)
     result = train_network(split_data, split_config, on_epoch=on_epoch, split_drives=split_drives)
     mode = train_network(mode_data, mode_config, on_epoch=on_epoch, split_drives=split_drives)
     x_test, y_test = select_inputs(mode_data, mode_config).subset(mode.split.test)

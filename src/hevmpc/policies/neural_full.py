@@ -10,17 +10,18 @@ request would cost is visible):
 
 - the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
   (1 on, 0 off; least squares, its output a score): a stopped engine is asked on when its first
-  output is at least ``start_at``, a running one off below ``stop_below`` (``policy.json``'s
-  ``mode_thresholds``, which a DAgger training calibrates in closed loop; else ``START_AT``,
-  ``STOP_BELOW``);
+  output is at least ``start_at``, a running one off below ``stop_below`` (``ModeThresholds``:
+  ``policy.json``'s ``mode_thresholds``, which a DAgger training calibrates in closed loop; else
+  ``START_AT``, ``STOP_BELOW``);
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
   only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
   engine charges). The engine-on time input is clamped into its training range.
 
 Safety layer, per step: standstill, engine off; braking (not in the networks' data: the NMPC is
 recorded where the demand is positive), ECMS's break-even rule: a running engine idles on until
-its idle fuel would reach a start's (10 s), then stops (without it every braking phase stopped
-the engine and cost a start: twice the NMPC's starts); traction, the mode is made feasible (the
+its idle fuel would reach a start's (10 s; the thresholds' ``braking_idle_share`` of it), then
+stops (without it every braking phase stopped the engine and cost a start: twice the NMPC's
+starts); traction, the mode is made feasible (the
 engine stays on while the minimum on-time forbids a stop, and comes on where the motor alone
 cannot meet the demand within its torque and the battery's power bounds), and with the engine on
 u is kept within max(0, 1 - Tm_max/Td) .. min(Te_max, Td + Tgen)/Td and, if the battery could not
@@ -40,6 +41,7 @@ from __future__ import annotations
 
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +87,9 @@ median of 0.86 (against 1.01 where it runs on): at 0.5 the engine hardly stopped
 gap to the DP on route-trained-01 and -untrained-01): 0.5 / 0.5 +17.3 / +13.2 %, 0.5 / 0.9
 +8.0 / +5.4 %, 0.7 / 0.9 +7.6 / +4.2 %, 0.85 / 0.9 +7.8 / +4.1 %, 0.7 / 0.95 +7.8 / +6.4 %,
 0.85 / 0.95 +7.2 / +4.4 % (docs/learn.md, "Full operation")."""
+BRAKING_IDLE_SHARE = 1.0
+"""Uncalibrated, a running engine idles through braking for the whole break-even time (ECMS's
+break-even rule for an unknown stop length)."""
 SPLIT_TARGET = "engine_torque_nm"
 """What the split network gives: the engine torque Te (u = Te / Td)."""
 ENGINE_TIME_FEATURE = "engine_on_time_s"
@@ -99,19 +104,34 @@ _OFF = Decision(0.0, engine_on=False)
 _OUTCOMES = {STANDSTILL: _STANDSTILL, BRAKING: _BRAKING, KEPT_ON: _KEPT_ON, OFF: _OFF}
 
 
-def policy_mode_thresholds(meta: dict[str, object]) -> tuple[float, float]:
-    """(start_at, stop_below) of a full-operation policy's ``policy.json`` (``meta``): its
-    ``mode_thresholds``, else the defaults."""
-    chosen = meta.get(MODE_THRESHOLDS_KEY)
-    if not isinstance(chosen, dict):
-        return START_AT, STOP_BELOW
-    try:
-        start_at, stop_below = float(chosen["start_at"]), float(chosen["stop_below"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(
-            f"policy.json: {MODE_THRESHOLDS_KEY} needs numbers start_at and stop_below ({exc})"
-        ) from None
-    return start_at, stop_below
+@dataclass(frozen=True)
+class ModeThresholds:
+    """Where the mode network's score and the braking idle turn the engine on and off."""
+
+    start_at: float = START_AT
+    """A stopped engine is asked on at a score of at least this."""
+    stop_below: float = STOP_BELOW
+    """A running engine (past its minimum on-time) is asked off at a score below this."""
+    braking_idle_share: float = BRAKING_IDLE_SHARE
+    """A running engine idles on through braking for this share of the break-even time (the
+    idle fuel of a start), then stops."""
+
+    @classmethod
+    def of_policy(cls, meta: dict[str, object]) -> ModeThresholds:
+        """A full-operation policy's, from its ``policy.json`` (``meta``): its
+        ``mode_thresholds``, else the defaults (a key it does not name keeps its default)."""
+        chosen = meta.get(MODE_THRESHOLDS_KEY)
+        if not isinstance(chosen, dict):
+            return cls()
+        try:
+            values = {
+                f: float(chosen[f]) for f in ("start_at", "stop_below", "braking_idle_share") if f in chosen
+            }
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"policy.json: {MODE_THRESHOLDS_KEY} needs numbers ({exc})") from None
+        if not 0.0 <= values.get("braking_idle_share", 0.0) <= 1.0:
+            raise InputError(f"policy.json: {MODE_THRESHOLDS_KEY}.braking_idle_share must lie in [0, 1]")
+        return cls(**values)
 
 
 def is_full_policy(policy_dir: str | Path) -> bool:
@@ -133,10 +153,9 @@ class FullNeuralPolicy(Policy):
         allow_other_vehicle: bool = False,
         ood: str | None = None,
         backend: str | None = None,
-        mode_thresholds: tuple[float, float] | None = None,
+        mode_thresholds: ModeThresholds | None = None,
     ) -> None:
-        """``mode_thresholds`` (start_at, stop_below) replaces the policy's own (a calibration's
-        candidates)."""
+        """``mode_thresholds`` replaces the policy's own (a calibration's candidates)."""
         super().__init__(vehicle)
         if vehicle.params.operation.mode != "full":
             raise InputError(
@@ -163,8 +182,9 @@ class FullNeuralPolicy(Policy):
         self._rule = rule
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
         self._dt = float(vehicle.sample_time_s)
-        self.start_at, self.stop_below = mode_thresholds or policy_mode_thresholds(self.split.network.info)
-        self._break_even_s = self._c.break_even_idle_s
+        self.thresholds = mode_thresholds or ModeThresholds.of_policy(self.split.network.info)
+        self.start_at, self.stop_below = self.thresholds.start_at, self.thresholds.stop_below
+        self._break_even_s = self.thresholds.braking_idle_share * self._c.break_even_idle_s
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
         self._mode_time = self._time_clamp(self.mode)
@@ -198,7 +218,8 @@ class FullNeuralPolicy(Policy):
 
     @property
     def break_even_idle_s(self) -> float:
-        """How long a running engine idles on through braking before it stops (a start's fuel)."""
+        """How long a running engine idles on through braking before it stops (the thresholds'
+        share of the time its idle fuel takes to reach a start's)."""
         return self._break_even_s
 
     @property
@@ -351,6 +372,7 @@ class FullNeuralPolicy(Policy):
                 "on_threshold": ON_THRESHOLD,
                 "start_at": self.start_at,
                 "stop_below": self.stop_below,
+                "braking_idle_share": self.thresholds.braking_idle_share,
             },
             "out_of_range_fallbacks": self.fallbacks,
             "mode_overrides": self.mode_overrides,
