@@ -1,12 +1,12 @@
 """The static C of the PIL, shipped as package data, and the literals of the generated headers.
 
 The harness (``pil_main.c``, ``pil_controller.h``), the instruction counter (``pil_count.c``)
-and the ports of the policies (``pil_rule.c``, ``pil_strategy_*.c``) are plain C files in
-``hevmpc/pil/c/``, compiled as they are with ``-Wall -Wextra -Werror`` by both toolchains. Only
-what depends on a vehicle, a trained network or the NMPC's settings is generated, per build: the
-``pil_*_data.h`` headers (through ``c_double`` and ``c_array``, so that every constant reads
-back as the very double the Python policy uses), ``pil_protocol.h``, the exported network and
-CasADi's solver.
+and the ports of the policies (``pil_rule.c``, ``pil_strategy_*.c``, the NMPC ports' shared
+``pil_nmpc_common.c``) are plain C files in ``hevmpc/pil/c/``, compiled as they are with
+``-Wall -Wextra -Werror`` by both toolchains. Only what depends on a vehicle, a trained network
+or the NMPC's settings is generated, per build: the ``pil_*_data.h`` headers (through
+``c_double`` and ``c_array``, so that every constant reads back as the very double the Python
+policy uses), ``pil_protocol.h``, the exported network and CasADi's solver.
 """
 
 from __future__ import annotations

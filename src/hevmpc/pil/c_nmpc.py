@@ -19,12 +19,16 @@ preview, the warm start (the previous solution and, if the settings say so, its 
 shifted by one stage), the seed of the stage entering the horizon (every stage on a cold start:
 the cheapest of ``seed_split_points`` candidate splits by the model), the acceptance checks, and
 the fallbacks (the rest of the previous plan while the model says it stays feasible, else the
-rule).
+rule). The part both ports share, ``c/pil_nmpc_common.c`` and ``.h`` (``NmpcSolver.solve`` with
+its warm or cold start, seed and acceptance checks, ``NmpcSolver.shift``, the shifted plan's
+check, the plan and guess kept from step to step), is compiled into either build
+(``_solver_files``); ``PIL_NMPC_FULL_OPERATION`` in ``pil_nmpc_data.h`` switches on the seed's
+upper SOC bound of full operation, as ``NmpcSolver._seed_stage`` does.
 
 In full operation (``nmpc_full_files``) ``c/pil_strategy_nmpc_full.c`` ports
-``NmpcPolicy._step_full`` around the same generated solver, here of the full NLP (the schedule's
-engine state in the stage parameters, ``StageData.for_schedule``; the lambda offset its last
-parameter): standstill (engine off, no solve), ``ScheduleSearch`` (the schedules of at most
+``NmpcPolicy._step_full`` on the same shared code and generated solver, here of the full NLP (the
+schedule's engine state in the stage parameters, ``StageData.for_schedule``; the lambda offset its
+last parameter): standstill (engine off, no solve), ``ScheduleSearch`` (the schedules of at most
 ``[full] switches`` switches as the plant makes them, ``admissible_starts``, the screening cost on
 the engine and motor maps with lambda(SOC) plus the offset, NumPy's summation and a stable sort),
 the NLP of the ``candidates`` cheapest from the kept plan's warm start (its multipliers only if
@@ -67,6 +71,8 @@ from hevmpc.vehicle.vehicle import Vehicle
 CASADI_BASENAME = "pil_nmpc_casadi"
 NMPC_DATA = "pil_nmpc_data.h"
 NMPC_SOURCE = "pil_strategy_nmpc.c"
+NMPC_COMMON_HEADER = "pil_nmpc_common.h"
+NMPC_COMMON_SOURCE = "pil_nmpc_common.c"
 NMPC_FULL_DATA = "pil_nmpc_full_data.h"
 NMPC_FULL_SOURCE = "pil_strategy_nmpc_full.c"
 NMPC_FULL_SWITCHES_MAX = 2
@@ -181,6 +187,8 @@ def nmpc_data_text(policy: NmpcPolicy) -> str:
 #define PIL_NMPC_POWER_LIMIT_W {c_double(problem.power_limit_w)}
 #define PIL_NMPC_SOFT {int(problem.soft)}
 #define PIL_NMPC_SOC_FLOOR {c_double(problem.soc_lower + problem.soc_bounds.lower_backoff)}
+/* full-hybrid operation (the seed refuses splits above the SOC's upper bound) */
+#define PIL_NMPC_FULL_OPERATION {int(problem.full)}
 
 /* seed of the stage entering the horizon (NmpcSolver's module docstring), on {len(grid)} splits */
 #define PIL_NMPC_SEED_POINTS {len(grid)}
@@ -214,16 +222,27 @@ def _check_portable(policy: NmpcPolicy) -> None:
         raise ValueError(f"the C NMPC has no {solver.rescue_name} rescue (use python_nmpc: no rescue)")
 
 
+def _solver_files(policy: NmpcPolicy) -> dict[str, str]:
+    """What both ports compile around: CasADi's generated solver, its constants and the code they
+    share (``pil_nmpc_common.c``: the solve, the seed, the warm start's shift, the shifted plan)."""
+    return {
+        **_generated_casadi(policy.solver.codegen()),
+        NMPC_DATA: nmpc_data_text(policy),
+        NMPC_COMMON_HEADER: static_source(NMPC_COMMON_HEADER),
+        NMPC_COMMON_SOURCE: static_source(NMPC_COMMON_SOURCE),
+    }
+
+
 def nmpc_files(policy: NmpcPolicy) -> dict[str, str]:
     """The NMPC's C files: the rule's (its fallback), CasADi's generated solver, its constants, the
-    port. A policy on another solver or with a rescue is refused: the C has only sqp with qrqp."""
+    code shared with the full port, the port. A policy on another solver or with a rescue is
+    refused: the C has only sqp with qrqp."""
     _check_portable(policy)
     if policy.problem.full:
         raise ValueError("nmpc_files: a full-operation NMPC (use nmpc_full_files)")
     return {
         **rule_files(python_rule(policy.vehicle)),
-        **_generated_casadi(policy.solver.codegen()),
-        NMPC_DATA: nmpc_data_text(policy),
+        **_solver_files(policy),
         NMPC_SOURCE: static_source(NMPC_SOURCE),
     }
 
@@ -309,14 +328,14 @@ def nmpc_full_state_doubles(policy: NmpcPolicy) -> int:
 
 def nmpc_full_files(policy: NmpcPolicy) -> dict[str, str]:
     """The full-operation NMPC's C files: the full rule's (its last fallback, the plant's rules with
-    it), CasADi's generated solver of the full NLP, its constants, the port."""
+    it), CasADi's generated solver of the full NLP, its constants, the code shared with the paper
+    port, the port."""
     _check_portable(policy)
     if not policy.problem.full:
         raise ValueError("nmpc_full_files: a paper-operation NMPC (use nmpc_files)")
     return {
         **rule_full_files(python_rule(policy.vehicle)),
-        **_generated_casadi(policy.solver.codegen()),
-        NMPC_DATA: nmpc_data_text(policy),
+        **_solver_files(policy),
         NMPC_FULL_DATA: nmpc_full_data_text(policy),
         NMPC_FULL_SOURCE: static_source(NMPC_FULL_SOURCE),
     }
