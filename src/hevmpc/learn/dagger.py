@@ -54,6 +54,7 @@ from hevmpc.learn.dataset import STATUS_OK, Dataset, samples_frame
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.features import output_names
+from hevmpc.policies.neural_full import ModeThresholds
 from hevmpc.vehicle.vehicle import Vehicle
 
 IDENTITY_FILE = "dagger.json"
@@ -151,8 +152,8 @@ class Rollout:
     features: tuple[str, ...] = ()
     dp_reference: bool = False
     """Also the DP held to the run's own final SOC (``vs_dp_eq_pct``, ``hevmpc.dp.reference``)."""
-    mode_thresholds: Any = None
-    """A full-operation network's ``ModeThresholds`` in place of its policy's own."""
+    mode_thresholds: ModeThresholds | None = None
+    """A full-operation network's thresholds in place of its policy's own."""
 
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
@@ -510,8 +511,6 @@ def calibrate_mode(
     rerun resumes)."""
     import itertools
 
-    from hevmpc.policies.neural_full import ModeThresholds
-
     d = config.dagger
     own = ModeThresholds.of_policy(json.loads((policy_dir / "policy.json").read_text()))
     folder = scratch / "calibration"
@@ -527,9 +526,8 @@ def calibrate_mode(
             point = json.loads(file.read_text())
         else:
             t0 = time.perf_counter()
-            kept = last_round["rollouts"]
-            if thresholds == own and all("charge_sustaining" in r for r in kept):
-                results = kept
+            if thresholds == own:
+                results = last_round["rollouts"]
             else:
                 runs = [
                     Rollout(

@@ -183,13 +183,22 @@ class FullNeuralPolicy(Policy):
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
         self._dt = float(vehicle.sample_time_s)
         self.thresholds = mode_thresholds or ModeThresholds.of_policy(self.split.network.info)
-        self.start_at, self.stop_below = self.thresholds.start_at, self.thresholds.stop_below
         self._break_even_s = self.thresholds.braking_idle_share * self._c.break_even_idle_s
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
         self._mode_time = self._time_clamp(self.mode)
         self._build_backend(backend)
         self.reset()
+
+    @property
+    def start_at(self) -> float:
+        """A stopped engine is asked on at a mode score of at least this (``thresholds``)."""
+        return self.thresholds.start_at
+
+    @property
+    def stop_below(self) -> float:
+        """A running engine is asked off at a mode score below this (``thresholds``)."""
+        return self.thresholds.stop_below
 
     @staticmethod
     def _time_clamp(network: Network) -> tuple[int, float, float]:
