@@ -19,6 +19,7 @@ from hevmpc.learn.dagger import (
     LABELS_FILE,
     Expert,
     aggregate,
+    kept_round,
     nmpc_sample,
     run_dagger,
     with_structure,
@@ -158,7 +159,7 @@ def test_rounds_aggregate_and_keep_the_split(two_rounds):
     ]
     assert outcome.dataset.n_samples == outcome.rounds[-1]["samples"]
     for r in outcome.rounds:
-        assert np.isfinite(r["fuel_gap_pct"]) and len(r["rollouts"]) == len(DRIVES)
+        assert np.isfinite(r["fuel_gap_pct"]) and len(r["runs"]) == r["rollouts"] == len(DRIVES)
     first = json.loads((scratch / "round-00" / "policy" / "policy.json").read_text())
     later = json.loads((scratch / "round-02" / "policy" / "policy.json").read_text())
     assert later["training_data"]["drives"] == first["training_data"]["drives"]
@@ -175,6 +176,46 @@ def test_a_kept_round_is_resumed(two_rounds):
     again = run_dagger(dataset, tiny(2), DRIVES, expert, scratch, train=None, write=None, log=lines.append)  # type: ignore[arg-type]
     assert [r["fuel_gap_pct"] for r in again.rounds] == [r["fuel_gap_pct"] for r in outcome.rounds]
     assert all("kept from an earlier run" in line for line in lines)
+
+
+def test_the_best_round_is_the_most_charge_sustaining_then_the_least_fuel():
+    rounds = [
+        {"charge_sustaining": 3, "vs_dp_eq_gap_points": 2.0},
+        {"charge_sustaining": 4, "vs_dp_eq_gap_points": 3.0},
+        {"charge_sustaining": 4, "vs_dp_eq_gap_points": 1.5},
+        {"charge_sustaining": 2, "vs_dp_eq_gap_points": 0.1},
+    ]
+    assert kept_round(rounds, "best") == 2 and kept_round(rounds, "last") == 3
+    no_dp = [{"charge_sustaining": 1, "fuel_gap_soc_corrected_pct": g} for g in (0.4, 0.2, 0.3)]
+    assert kept_round(no_dp, "best") == 1
+
+
+def test_keeping_the_best_round_returns_its_network_and_data(data_dir, two_rounds, tmp_path):
+    dataset, expert, _, outcome = two_rounds
+    config = tiny(2)
+    config = config.model_copy(update={"dagger": config.dagger.model_copy(update={"keep": "best"})})
+    best = run_dagger(dataset, config, DRIVES, expert, tmp_path / "s", train=fit, write=write_policy)
+    # the same rounds (keep only chooses among them), the best one's folder and training data
+    assert [r["fuel_gap_pct"] for r in best.rounds] == [r["fuel_gap_pct"] for r in outcome.rounds]
+    assert best.kept_round == kept_round(outcome.rounds, "best") and outcome.kept_round == 2
+    assert best.policy_dir == tmp_path / "s" / f"round-{best.kept_round:02d}" / "policy"
+    assert best.dataset.n_samples == best.rounds[best.kept_round]["samples"]
+    # the last round made the worst (its record, as a rerun reads it): an earlier one is kept
+    record = tmp_path / "s" / "round-02" / "round.json"
+    worse = json.loads(record.read_text())
+    worse["charge_sustaining"] = -1
+    record.write_text(json.dumps(worse))
+    earlier = run_dagger(dataset, config, DRIVES, expert, tmp_path / "s", train=None, write=None)  # type: ignore[arg-type]
+    assert earlier.kept_round == kept_round(outcome.rounds[:2], "best") < 2
+    assert earlier.policy_dir == tmp_path / "s" / f"round-{earlier.kept_round:02d}" / "policy"
+    assert (
+        earlier.dataset.n_samples == outcome.rounds[earlier.kept_round]["samples"] < outcome.dataset.n_samples
+    )
+    meta = train_policy(data_dir, tmp_path / "p", config=config, drives=DRIVES)
+    assert meta["dagger"]["keep"] == "best" and meta["dagger"]["kept_round"] == best.kept_round
+    assert meta["training_data"]["samples"] == best.dataset.n_samples
+    for key, value in weights(tmp_path / "p").items():
+        np.testing.assert_array_equal(value, weights(best.policy_dir)[key])
 
 
 def test_zero_rounds_is_the_plain_training(data_dir, two_rounds, tmp_path):

@@ -77,6 +77,8 @@ class TrainConfig(_Section):
     dagger_rounds: int | None = Field(default=None, ge=0)
     """DAgger rounds after the first training, on the trained drives (``hevmpc.learn.dagger``);
     None: ``default_train.toml``'s ``[dagger] rounds`` (1). The quick budget keeps its own."""
+    dagger_keep: Literal["last", "best"] | None = None
+    """The DAgger round kept as the policy (``[dagger] keep``); None: ``default_train.toml``'s."""
 
 
 class EvaluateConfig(_Section):

@@ -142,6 +142,10 @@ class DaggerSettings(_Frozen):
     dp_reference: bool
     """Also report each round's gap against the DP held to each rollout's final SOC (the
     points of ``vs_dp_eq_pct``, the network's less the NMPC's): one DP per rollout."""
+    keep: Literal["last", "best"]
+    """The round whose network is the policy: the last, or the best by its closed-loop rollouts
+    (most charge-sustaining, then the least fuel gap; Ross et al.'s choice of the best policy
+    of the rounds)."""
     calibrate_mode: bool
     """Full operation: after the last round, choose the mode network's thresholds on the grid
     below by closed-loop rollouts on the same drives and SOCs (``hevmpc.learn.dagger``)."""

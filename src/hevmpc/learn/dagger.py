@@ -15,7 +15,12 @@ would do there:
 2. Every network is also rolled out without labels once trained, so each round reports its
    closed-loop gap: 100 x (fuel of the network / fuel of the NMPC - 1) on the same drives from
    the same SOCs, raw and SOC-corrected (``fuel_kg_soc_corrected``), mean over the rollouts.
-3. Full operation (``[dagger] calibrate_mode``): the last network's mode thresholds are chosen
+3. The policy is the last round's network, or (``[dagger] keep = "best"``) the round's whose
+   rollouts are best: the most charge-sustaining (SAE J1711), then the least fuel gap (against
+   the DP at each run's final SOC where ``dp_reference``): Ross et al. return the best of the
+   rounds' policies, since a later round is not always better (the full study's seed 12 went
+   +1.68, +1.31, +1.38, +1.84 points over rounds 0-3).
+4. Full operation (``[dagger] calibrate_mode``): the kept network's mode thresholds are chosen
    on the ``mode_start_at`` x ``mode_stop_below`` x ``mode_braking_idle_share`` grid by more
    unlabelled rollouts (``calibrate_mode``); the mode network's score is a regression of a 0/1
    target, and where its thresholds sit is a closed-loop question (starts against charge), not a
@@ -276,6 +281,8 @@ def gap(network: list[dict[str, Any]], nmpc: list[dict[str, Any]]) -> dict[str, 
         )
     return {
         **out,
+        "charge_sustaining": int(sum(bool(a["charge_sustaining"]) for a in network)),
+        "rollouts": len(network),
         "fuel_gap_pct": float(np.mean(raw)),
         "fuel_gap_soc_corrected_pct": float(np.mean(corrected)),
         "soc_final_mean": float(np.mean([a["soc_final"] for a in network])),
@@ -340,15 +347,17 @@ def with_structure(config: TrainConfig, hidden: Sequence[int]) -> TrainConfig:
 
 @dataclass
 class DaggerOutcome:
-    """The last round's policy folder (in the scratch), the aggregated data and the rounds."""
+    """The kept round's policy folder (in the scratch), its training data and the rounds."""
 
     policy_dir: Path
     dataset: Dataset
     rounds: list[dict[str, Any]]
     nmpc: list[dict[str, Any]]
     calibration: dict[str, Any] | None = None
-    """Full operation: the mode thresholds chosen after the last round and the grid's figures
-    (``calibrate_mode``); None where none ran."""
+    """Full operation: the mode thresholds chosen for the kept round's network and the grid's
+    figures (``calibrate_mode``); None where none ran."""
+    kept_round: int = 0
+    """The round whose network ``policy_dir`` holds (``[dagger] keep``)."""
 
 
 def run_dagger(
@@ -455,7 +464,7 @@ def run_dagger(
                 "validation_mse": meta["validation_error"],
                 "test_mse": meta["test_error"],
                 **gap([s for s, _ in results], nmpc),
-                "rollouts": [s for s, _ in results],
+                "runs": [s for s, _ in results],
                 "train_seconds": round(trained_s, 1),
                 "rollout_seconds": round(time.perf_counter() - t1, 1),
             }
@@ -479,15 +488,21 @@ def run_dagger(
             labels.append(pd.read_parquet(folder / LABELS_FILE))
         if r == 0:  # later rounds retrain the structures the first training chose
             fixed = hidden_layers(policy_dir)
-    final = scratch / f"round-{k:02d}" / POLICY_SUBDIR
+    kept = kept_round(rounds, d.keep)
+    if kept != k:
+        say(f"dagger: round {kept}'s network kept (the best by its rollouts)")
+        data = aggregate(dataset, labels[:kept])
+    final = scratch / f"round-{kept:02d}" / POLICY_SUBDIR
     calibration = None
     if (
         full
         and d.calibrate_mode
         and len(d.mode_start_at) * len(d.mode_stop_below) * len(d.mode_braking_idle_share) > 1
     ):
-        calibration = calibrate_mode(final, jobs, expert, config, nmpc, rounds[-1], scratch, say)
-    return DaggerOutcome(policy_dir=final, dataset=data, rounds=rounds, nmpc=nmpc, calibration=calibration)
+        calibration = calibrate_mode(final, jobs, expert, config, nmpc, rounds[kept], scratch, say)
+    return DaggerOutcome(
+        policy_dir=final, dataset=data, rounds=rounds, nmpc=nmpc, calibration=calibration, kept_round=kept
+    )
 
 
 CALIBRATION_FILE = "calibration.json"
@@ -499,15 +514,15 @@ def calibrate_mode(
     expert: Expert,
     config: TrainConfig,
     nmpc: list[dict[str, Any]],
-    last_round: dict[str, Any],
+    own_round: dict[str, Any],
     scratch: Path,
     say: Callable[[str], None],
 ) -> dict[str, Any]:
     """The full-operation network's ``ModeThresholds`` (start_at, stop_below, braking idle share)
     chosen on the ``[dagger]`` grid by closed-loop rollouts on ``jobs``: the most
     charge-sustaining rollouts (SAE J1711), then the least fuel (``gap``: against the DP at each
-    run's final SOC where ``dp_reference``, else SOC-corrected against the NMPC). The last round's
-    rollouts stand for the policy's own thresholds; each grid point is kept in ``scratch`` (a
+    run's final SOC where ``dp_reference``, else SOC-corrected against the NMPC). The kept round's
+    rollouts (``own_round``) stand for the policy's own thresholds; each grid point is kept in ``scratch`` (a
     rerun resumes)."""
     import itertools
 
@@ -527,7 +542,7 @@ def calibrate_mode(
         else:
             t0 = time.perf_counter()
             if thresholds == own:
-                results = last_round["rollouts"]
+                results = own_round["runs"]
             else:
                 runs = [
                     Rollout(
@@ -545,8 +560,6 @@ def calibrate_mode(
                 "start_at": start_at,
                 "stop_below": stop_below,
                 "braking_idle_share": share,
-                "charge_sustaining": int(sum(bool(r["charge_sustaining"]) for r in results)),
-                "rollouts": len(results),
                 **gap(results, nmpc),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
@@ -557,7 +570,7 @@ def calibrate_mode(
             f"mode thresholds {name}: {point['charge_sustaining']}/{point['rollouts']} "
             f"charge-sustaining, {what} {figure:+.3f}"
         )
-    best = min(points, key=lambda p: (-p["charge_sustaining"], _calibration_objective(p)[0]))
+    best = min(points, key=_ranking)
     chosen = {k: best[k] for k in ("start_at", "stop_below", "braking_idle_share")}
     say("mode thresholds chosen: " + ", ".join(f"{k} {v:g}" for k, v in chosen.items()))
     return {
@@ -565,6 +578,20 @@ def calibrate_mode(
         "rule": "most charge-sustaining rollouts (|NEC| <= 1 %), then the least fuel gap",
         "grid": points,
     }
+
+
+def kept_round(rounds: Sequence[dict[str, Any]], keep: str) -> int:
+    """The round whose network is the policy (``[dagger] keep``): the last, or the first of the
+    best by ``_ranking``."""
+    if keep == "last":
+        return len(rounds) - 1
+    return min(range(len(rounds)), key=lambda r: _ranking(rounds[r]))
+
+
+def _ranking(point: dict[str, Any]) -> tuple[int, float]:
+    """The order of rounds and calibration points, best first: the most charge-sustaining
+    rollouts, then the least fuel (``_calibration_objective``)."""
+    return -int(point["charge_sustaining"]), _calibration_objective(point)[0]
 
 
 def _calibration_objective(point: dict[str, Any]) -> tuple[float, str]:
@@ -582,6 +609,8 @@ def summary(outcome: DaggerOutcome, config: TrainConfig) -> dict[str, Any]:
         "soc0": list(config.dagger.soc0),
         "drives": sorted({r["drive"] for r in outcome.nmpc}),
         "nmpc_fuel_kg": [r["fuel_kg"] for r in outcome.nmpc],
-        "per_round": [{k: v for k, v in r.items() if k != "rollouts"} for r in outcome.rounds],
+        "per_round": [{k: v for k, v in r.items() if k != "runs"} for r in outcome.rounds],
+        "keep": config.dagger.keep,
+        "kept_round": outcome.kept_round,
         "gap": "100 x (network fuel / NMPC fuel - 1), mean over the rollouts (drive x soc0)",
     }
