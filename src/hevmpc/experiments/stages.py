@@ -157,6 +157,7 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
     if "dagger" in policy:
         summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
+        summary["dagger_kept_round"] = policy["dagger"].get("kept_round")
     chosen = policy["hyperparameters"]["chosen_neurons"]
     mode = ctx.out_dir / POLICY_DIR / MODE_DIR / "policy.json"  # full operation: the mode network's own
     mode_hidden = f"mode_hidden = {json.loads(mode.read_text())['hidden_layers']}\n" if mode.exists() else ""

@@ -67,7 +67,8 @@ def train_command(
             f"validation MSE {e['validation_mse']:.3g}, test MSE {e['test_mse']:.3g} "
             f"(mean predictor {e['test_mse_mean_predictor']:.3g}) -> {out}"
         )
-        for r in (meta.get("dagger") or {}).get("per_round", []):
+        rounds = meta.get("dagger") or {}
+        for r in rounds.get("per_round", []):
             typer.echo(
                 f"  DAgger round {r['round']}: closed loop vs NMPC fuel {r['fuel_gap_pct']:+.3f} % "
                 f"(SOC-corrected {r['fuel_gap_soc_corrected_pct']:+.3f} %"
@@ -77,4 +78,9 @@ def train_command(
                     else ""
                 )
                 + f"), {r['samples']} samples"
+                + (
+                    " (kept)"
+                    if rounds.get("keep") == "best" and r["round"] == rounds.get("kept_round")
+                    else ""
+                )
             )
