@@ -241,6 +241,31 @@ def test_train_policy_with_dagger_writes_the_rounds(data_dir, tmp_path):
     assert not (tmp_path / "p.dagger").exists()  # the scratch goes once the policy is in place
 
 
+def test_hevmpc_train_marks_the_kept_round(data_dir, two_rounds, tmp_path, capsys):
+    _, _, _, outcome = two_rounds
+    (tmp_path / "drives").mkdir()
+    for drive in DRIVES:
+        drive.to_csv(tmp_path / "drives" / f"{drive.name}.csv")
+    (tmp_path / "train.toml").write_text(
+        "[structure]\ninitial_hidden = [4, 3]\ngrowth_step = [0, 0]\nmax_growth = 0\n"
+        "trainings_per_structure = 1\n[training]\nmax_epochs = 5\nfirst_action_weight = 1.0\n"
+        '[dagger]\nrounds = 2\nworkers = 1\ndp_reference = false\nkeep = "best"\n'
+    )
+    args = ["train", "--data", str(data_dir), "--drives", str(tmp_path / "drives")]
+    with pytest.raises(SystemExit) as done:
+        main([*args, "--config", str(tmp_path / "train.toml"), "--out", str(tmp_path / "p")])
+    assert done.value.code == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "DAgger round" in line]
+    assert [line.strip().split(":")[0] for line in lines] == [
+        "DAgger round 0",
+        "DAgger round 1",
+        "DAgger round 2",
+    ]
+    assert [i for i, line in enumerate(lines) if line.endswith("(kept)")] == [
+        kept_round(outcome.rounds, "best")
+    ]
+
+
 def test_negative_rounds_are_one_error_line(data_dir, tmp_path, capsys):
     with pytest.raises(SystemExit) as done:
         main(["train", "--data", str(data_dir), "--dagger", "-1", "--out", str(tmp_path / "p")])
