@@ -174,8 +174,7 @@ def _trained(
     """The study's network (``[train]``: the structure search or ``structure``'s settings, its
     inputs, detector and seed (or ``seed``); DAgger's ``dagger_rounds`` and ``dagger_keep``, else
     as default_train.toml sets them, rolling out on the trained drives, resumed from ``scratch``)
-    trained on ``data`` into
-    ``out`` (its settings file beside it); the policy's metadata."""
+    trained on ``data`` into ``out`` (its settings file beside it); the policy's metadata."""
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train

@@ -522,8 +522,8 @@ def calibrate_mode(
     chosen on the ``[dagger]`` grid by closed-loop rollouts on ``jobs``: the most
     charge-sustaining rollouts (SAE J1711), then the least fuel (``gap``: against the DP at each
     run's final SOC where ``dp_reference``, else SOC-corrected against the NMPC). The kept round's
-    rollouts (``own_round``) stand for the policy's own thresholds; each grid point is kept in ``scratch`` (a
-    rerun resumes)."""
+    rollouts (``own_round``) stand for the policy's own thresholds; each grid point is kept in
+    ``scratch`` (a rerun resumes)."""
     import itertools
 
     d = config.dagger
