@@ -44,7 +44,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -557,9 +557,7 @@ def calibrate_mode(
                 ]
                 results = [r for r, _ in run_rollouts(runs, d.workers)]
             point = {
-                "start_at": start_at,
-                "stop_below": stop_below,
-                "braking_idle_share": share,
+                **asdict(thresholds),
                 **gap(results, nmpc),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
@@ -571,7 +569,7 @@ def calibrate_mode(
             f"charge-sustaining, {what} {figure:+.3f}"
         )
     best = min(points, key=_ranking)
-    chosen = {k: best[k] for k in ("start_at", "stop_below", "braking_idle_share")}
+    chosen = {f.name: best[f.name] for f in fields(ModeThresholds)}
     say("mode thresholds chosen: " + ", ".join(f"{k} {v:g}" for k, v in chosen.items()))
     return {
         **chosen,

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import os
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -124,9 +124,7 @@ class ModeThresholds:
         if not isinstance(chosen, dict):
             return cls()
         try:
-            values = {
-                f: float(chosen[f]) for f in ("start_at", "stop_below", "braking_idle_share") if f in chosen
-            }
+            values = {f.name: float(chosen[f.name]) for f in fields(cls) if f.name in chosen}
         except (TypeError, ValueError) as exc:
             raise InputError(f"policy.json: {MODE_THRESHOLDS_KEY} needs numbers ({exc})") from None
         if not 0.0 <= values.get("braking_idle_share", 0.0) <= 1.0:
@@ -306,7 +304,8 @@ class FullNeuralPolicy(Policy):
             return self._take_over(obs, "box")
         score = float(self.mode.forward(xm[None, :])[0, 0])
         running = obs.engine_on_time_s > 0.0
-        on = score >= self.stop_below if running else score >= self.start_at
+        t = self.thresholds
+        on = score >= t.stop_below if running else score >= t.start_at
         off_ok, _ = self._c.engine_off(obs)  # the motor alone, and the minimum on-time
         if not on and not off_ok:
             self.mode_overrides += 1
