@@ -5,6 +5,8 @@ of a full-operation dataset, and a mode network trained beside the split network
 from __future__ import annotations
 
 import json
+import math
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -21,9 +23,11 @@ from hevmpc.policies.network import random_network
 from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.neural_full import (
     MODE_DIR,
+    MODE_OUTPUT_KEY,
     MODE_THRESHOLDS_KEY,
     FullNeuralPolicy,
     ModeThresholds,
+    on_output,
 )
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
@@ -128,10 +132,43 @@ def test_mode_thresholds_decide_the_engine_state(tmp_path, full, urban):
             ModeThresholds.of_policy({MODE_THRESHOLDS_KEY: bad})
 
 
+def test_a_logit_mode_network_compares_its_thresholds_as_logits(tmp_path, full, urban):
+    """A mode network trained on the cross-entropy (``mode_output`` "logit"): its probability
+    thresholds decide as a score network's at their logits, in either back end, also at 0 and 1
+    (always start, never stay on: infinite logits in the C)."""
+    assert on_output(0.7, "score") == 0.7 and on_output(0.5, "logit") == 0.0
+    assert (on_output(0.0, "logit"), on_output(1.0, "logit")) == (-math.inf, math.inf)
+    (tmp_path / "score").mkdir()
+    score = random_full_policy(tmp_path / "score", full, 1)
+    logit = shutil.copytree(score, tmp_path / "logit")
+    meta = json.loads((logit / "policy.json").read_text())
+    (logit / "policy.json").write_text(json.dumps({**meta, MODE_OUTPUT_KEY: "logit"}))
+    p, q = 0.8, 0.3
+    as_logits = ModeThresholds(math.log(p / (1 - p)), math.log(q / (1 - q)))
+    reference = simulate(urban, FullNeuralPolicy(full, score, mode_thresholds=as_logits), soc0=0.6)
+    for backend in ("numpy", "auto"):
+        policy = FullNeuralPolicy(full, logit, backend=backend, mode_thresholds=ModeThresholds(p, q))
+        assert policy.start_at == pytest.approx(as_logits.start_at)
+        assert policy.describe()["mode_network"]["start_at"] == p  # the thresholds as given
+        trace = simulate(urban, policy, soc0=0.6)
+        assert np.array_equal(trace["engine_on"], reference["engine_on"])
+    extremes = [
+        simulate(
+            urban,
+            FullNeuralPolicy(full, logit, backend=b, mode_thresholds=ModeThresholds(0.0, 1.0)),
+            soc0=0.6,
+        )
+        for b in ("numpy", "auto")
+    ]
+    assert np.array_equal(extremes[0]["engine_on"], extremes[1]["engine_on"])
+    assert extremes[0]["engine_start"].sum() > reference["engine_start"].sum()
+    (logit / "policy.json").write_text(json.dumps({**meta, MODE_OUTPUT_KEY: "probability"}))
+    with pytest.raises(InputError, match="mode_output 'probability'"):
+        FullNeuralPolicy(full, logit)
+
+
 def test_paper_policies_stay_paper(tmp_path, full):
     folder = random_full_policy(tmp_path, full, 5)
-    import shutil
-
     shutil.rmtree(folder / MODE_DIR)
     assert isinstance(make_policy("dnn", full, policy_dir=folder), NeuralPolicy)
 

@@ -255,3 +255,63 @@ def test_train_policy_selects_the_papers_inputs(tmp_path, small_config_file) -> 
         tmp_path / "ds", tmp_path / "picked", config=small_config_file, quick=True, features="soc, accel_1"
     )
     assert picked["features"] == ["soc", "accel_1"]
+
+
+def _classes(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two inputs, two 0 / 1 outputs: a line's side and its complement (a little label noise)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.0, 1.0, (n, 2))
+    side = (x[:, 0] + 0.5 * x[:, 1] > 0.1).astype(float)
+    flip = rng.random(n) < 0.03
+    side[flip] = 1.0 - side[flip]
+    return x, np.stack([side, 1.0 - side], axis=1)
+
+
+@pytest.mark.parametrize("optimizer", ["lm", "adam"])
+def test_logistic_loss_classifies_and_reports_its_cross_entropy(optimizer) -> None:
+    """Either optimiser on the weighted cross-entropy: logits that classify the validation rows,
+    curves that are the loss itself (output 0 weighted as given), and LM's training loss never up."""
+    from hevmpc.learn.training import Problem, train_one
+
+    weight = np.array([10.0, 1.0])
+    problem = Problem.from_numpy(
+        _classes(600, 1), _classes(300, 2), np.ones(2), loss="logistic", output_weight=weight
+    )
+    config = default_train_config().training
+    lm = config.lm.model_copy(update={"patience": 10})
+    adam = config.adam.model_copy(update={"learning_rate": 0.02})
+    run = train_one(optimizer, [2, 6, 2], problem, lm, adam, 120, seed=3)
+    out = forward(run.layout, run.theta, problem.x_val)
+    accuracy = float(((out >= 0.0) == (problem.y_val == 1.0)).double().mean())
+    assert accuracy > 0.9
+    p = torch.sigmoid(out).numpy()
+    y = problem.y_val.numpy()
+    ce = -(y * np.log(p) + (1.0 - y) * np.log(1.0 - p)) * weight
+    assert run.validation_mse == pytest.approx(float(ce.mean()), rel=1e-9)
+    assert run.validation_mse < 0.5 * run.curves["validation"][0]
+    if optimizer == "lm":
+        train = np.array(run.curves["train"])
+        assert (np.diff(train) <= 1e-12).all()
+    with pytest.raises(ValueError, match="unknown loss"):
+        Problem.from_numpy(_classes(10, 1), _classes(10, 2), np.ones(2), loss="hinge")
+
+
+def test_a_logistic_network_is_trained_on_its_targets_as_they_are(dataset, small) -> None:
+    """train_network(loss="logistic"): outputs are logits (no output normalisation), errors those
+    of the sigmoids; targets that are not 0 / 1 are refused."""
+    from dataclasses import replace
+
+    labels = (dataset.targets > np.median(dataset.targets, axis=0)).astype(float)
+    binary = replace(dataset, targets=labels)
+    config = small.model_copy(
+        update={
+            "structure": small.structure.model_copy(update={"max_growth": 0, "trainings_per_structure": 1})
+        }
+    )
+    result = train_network(binary, config, loss="logistic")
+    net = result.network
+    assert np.array_equal(net.y_center, np.zeros(HORIZON)) and np.array_equal(net.y_gain, np.ones(HORIZON))
+    e = result.errors
+    assert 0.0 <= e["test_mae"] <= 1.0 and e["test_mse"] < e["test_mse_mean_predictor"]
+    with pytest.raises(InputError, match="0 / 1 targets"):
+        train_network(dataset, config, loss="logistic")

@@ -79,6 +79,8 @@ class TrainConfig(_Section):
     None: ``default_train.toml``'s ``[dagger] rounds`` (1). The quick budget keeps its own."""
     dagger_keep: Literal["last", "best"] | None = None
     """The DAgger round kept as the policy (``[dagger] keep``); None: ``default_train.toml``'s."""
+    mode_loss: Literal["squared", "logistic"] | None = None
+    """Full operation: the mode network's loss (``[training] mode_loss``); None: ``default_train.toml``'s."""
 
 
 class EvaluateConfig(_Section):

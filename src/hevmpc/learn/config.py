@@ -111,6 +111,10 @@ class TrainingSettings(_Frozen):
     """Weight of u(k), the only output the closed loop applies, in the training loss (the others
     weigh 1): its normalised target is scaled by sqrt(weight), which the stored normalisation
     undoes, so the network and its format are unchanged (docs/learn.md, DAgger and accuracy)."""
+    mode_loss: Literal["squared", "logistic"] = "squared"
+    """Full operation's mode network: ``squared`` regresses the plan's engine state (its output a
+    score), ``logistic`` classifies it (outputs logits, the binary cross-entropy of their sigmoids;
+    the policy's thresholds are then probabilities; docs/learn.md, "The mode network's loss")."""
     lm: LmSettings
     adam: AdamSettings
 

@@ -141,16 +141,19 @@ def train_network(
     *,
     on_epoch: Callable[[int], None] | None = None,
     split_drives: dict[str, list[str]] | None = None,
+    loss: str = "squared",
 ) -> TrainResult:
     """Select the inputs, search the structures, train, and return the chosen network.
 
     ``on_epoch(n)`` is called with the number of epochs just done (for a progress bar).
     ``split_drives`` (set -> drive names) fixes the split instead of the seed's (``split_like``).
+    ``loss`` ``"logistic"``: 0 / 1 targets classified, the network's outputs logits
+    (``hevmpc.learn.training``); its errors are then those of the sigmoids.
     """
     from hevmpc.learn.training import torch_threads
 
     with torch_threads(config.training.threads):
-        return _train_network(select_inputs(dataset, config), config, on_epoch, split_drives)
+        return _train_network(select_inputs(dataset, config), config, on_epoch, split_drives, loss)
 
 
 def train_policy(
@@ -253,7 +256,7 @@ def full_networks(
     """Full operation (``hevmpc.policies.neural_full``): the split network on the engine-on
     samples, the mode network on the plan's engine state of every sample, the same inputs and
     structure search (or each its ``fixed`` hidden layers, ``split`` and ``mode``)."""
-    from hevmpc.policies.neural_full import ON_THRESHOLD
+    from hevmpc.policies.neural_full import ON_THRESHOLD, on_output
 
     assert dataset.engine_targets is not None
     on = dataset.engine_targets[:, 0] == 1.0
@@ -272,25 +275,35 @@ def full_networks(
     mode_hidden = settings.structure.mode_hidden if fixed is None else fixed["mode"]
     mode_config = settings if mode_hidden is None else with_structure(settings, mode_hidden)
     result = train_network(split_data, split_config, on_epoch=on_epoch, split_drives=split_drives)
-    mode = train_network(mode_data, mode_config, on_epoch=on_epoch, split_drives=split_drives)
+    loss = settings.training.mode_loss
+    mode = train_network(mode_data, mode_config, on_epoch=on_epoch, split_drives=split_drives, loss=loss)
     x_test, y_test = select_inputs(mode_data, mode_config).subset(mode.split.test)
-    agreement = float(np.mean((mode.network.forward(x_test)[:, 0] >= ON_THRESHOLD) == (y_test[:, 0] == 1.0)))
+    on = mode.network.forward(x_test)[:, 0] >= on_output(ON_THRESHOLD, mode_output(loss))
+    agreement = float(np.mean(on == (y_test[:, 0] == 1.0)))
     return FullNetworks(split_data, result, mode_data, mode, mode_config, agreement)
+
+
+def mode_output(loss: str) -> str:
+    """What a mode network trained on ``loss`` gives: a ``score`` (squared) or a ``logit``."""
+    return "logit" if loss == "logistic" else "score"
 
 
 def write_full_policy(folder: Path, settings: TrainConfig, networks: FullNetworks) -> None:
     """A full-operation policy folder: the split network's, with the mode network in ``mode/``."""
-    from hevmpc.policies.neural_full import MODE_DIR, SPLIT_TARGET
+    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY, SPLIT_TARGET
 
+    output = mode_output(settings.training.mode_loss)
     extra = {
         "operation": "full",
         "mode_network": MODE_DIR,
+        MODE_OUTPUT_KEY: output,
         "mode_test_agreement": networks.agreement,
         "split_target": SPLIT_TARGET,
     }
     write_policy(folder, networks.split_data, settings, networks.split, extra)
     (folder / MODE_DIR).mkdir()
-    role = {"role": "engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= 0.5"}
+    on_at = "logit 0 (probability 0.5)" if output == "logit" else "0.5"
+    role = {"role": f"engine state: outputs are the plan's engine_on_i (1 on), on when output 0 >= {on_at}"}
     write_policy(folder / MODE_DIR, networks.mode_data, networks.mode_config, networks.mode, role)
 
 
@@ -488,6 +501,7 @@ def _train_network(
     config: TrainConfig,
     on_epoch: Callable[[int], None] | None,
     split_drives: dict[str, list[str]] | None = None,
+    loss: str = "squared",
 ) -> TrainResult:
     from hevmpc.learn.training import Problem, train_one
 
@@ -496,17 +510,31 @@ def _train_network(
     train_rows = subsample(split.train, config.max_train_samples)
     x_train, y_train = dataset.subset(train_rows)
     x_center, x_gain = minmax_normalisation(x_train)
-    y_center, y_gain = minmax_normalisation(y_train)
-    if config.training.first_action_weight != 1.0:  # u(k)'s error weighs this much more in the MSE
-        y_gain = y_gain.copy()
-        y_gain[0] *= np.sqrt(config.training.first_action_weight)
+    logistic = loss == "logistic"
+    output_weight = None
+    if logistic:  # 0 / 1 targets as they are, the outputs logits; output 0's loss weighted
+        if not np.isin(y_train, (0.0, 1.0)).all():
+            raise InputError(f"{dataset.path}: a logistic loss needs 0 / 1 targets")
+        y_center, y_gain = np.zeros(y_train.shape[1]), np.ones(y_train.shape[1])
+        output_weight = np.ones(y_train.shape[1])
+        output_weight[0] = config.training.first_action_weight
+    else:
+        y_center, y_gain = minmax_normalisation(y_train)
+        if config.training.first_action_weight != 1.0:  # u(k)'s error weighs this much more in the MSE
+            y_gain = y_gain.copy()
+            y_gain[0] *= np.sqrt(config.training.first_action_weight)
 
     def normalise(rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
         x, y = dataset.subset(rows)
         return (x - x_center) * x_gain, (y - y_center) * y_gain
 
     problem = Problem.from_numpy(
-        normalise(train_rows), normalise(split.validation), 1.0 / y_gain, normalise(split.test)
+        normalise(train_rows),
+        normalise(split.validation),
+        1.0 / y_gain,
+        normalise(split.test),
+        loss=loss,
+        output_weight=output_weight,
     )
     t = config.training
     structure_search: list[dict[str, Any]] = []
@@ -576,10 +604,15 @@ def _train_network(
         y_gain=y_gain,
         input_ranges=np.stack([x_all[train_rows].min(axis=0), x_all[train_rows].max(axis=0)], axis=1),
     )
+
+    def predict(x: FloatArray) -> FloatArray:  # a logistic network's errors are its sigmoids'
+        out = network.forward(x)
+        return 1.0 / (1.0 + np.exp(-out)) if logistic else out
+
     errors: dict[str, float] = {}
     for name, rows in (("train", train_rows), ("validation", split.validation), ("test", split.test)):
         x, y = dataset.subset(rows)
-        e = network.forward(x) - y
+        e = predict(x) - y
         errors[f"{name}_mse"] = float(np.mean(e * e))
         errors[f"{name}_rmse"] = float(np.sqrt(np.mean(e * e)))
         errors[f"{name}_mae"] = float(np.mean(np.abs(e)))
@@ -601,7 +634,7 @@ def _train_network(
         structure_search=structure_search,
         errors=errors,
         curves=best_run.curves,
-        test_errors=network.forward(x_test) - y_test,
+        test_errors=predict(x_test) - y_test,
     )
 
 

@@ -13,6 +13,13 @@ at one block plus the P x P normal matrix.
 
 Early stopping (both optimisers): the parameters with the lowest validation error are kept;
 training stops after ``patience`` epochs without a new best.
+
+A problem's ``loss`` is ``"squared"`` (the above) or ``"logistic"``: the targets are 0 / 1, the
+outputs logits, the loss the binary cross-entropy of sigmoid(output), each output weighted by
+``output_weight`` (full operation's mode network, a classification of the engine state). LM then
+takes Gauss-Newton steps of that loss, (J'WJ + mu I) dx = J'(p - y) with W = p (1 - p) (iteratively
+reweighted least squares, damped as above); Adam its gradient. Its curves are the mean weighted
+cross-entropy (nats), not an MSE.
 """
 
 from __future__ import annotations
@@ -31,6 +38,8 @@ from hevmpc.learn.config import AdamSettings, LmSettings
 
 FloatArray = NDArray[np.float64]
 DTYPE = torch.float64
+LOSSES = ("squared", "logistic")
+"""What a network is trained on: the MSE of its outputs, or the cross-entropy of their sigmoids."""
 
 
 @dataclass(frozen=True)
@@ -121,7 +130,8 @@ class TrainingRun:
     stop_reason: str
     seconds: float
     curves: dict[str, list[float]] = field(default_factory=dict)
-    """``train``, ``validation`` (and ``test`` if given): MSE in u units, epoch 0 = initial."""
+    """``train``, ``validation`` (and ``test`` if given): MSE in u units (a logistic problem's:
+    its mean weighted cross-entropy), epoch 0 = initial."""
     elapsed_s: list[float] = field(default_factory=list)
     """Wall-clock time from the start of the training at each point of the curves."""
 
@@ -138,7 +148,10 @@ class TrainingRun:
 
 @dataclass(frozen=True)
 class Problem:
-    """Normalised data of one split; ``output_scale`` turns normalised residuals into u."""
+    """Normalised data of one split; ``output_scale`` turns normalised residuals into u.
+
+    ``loss`` ``"logistic"``: the targets are 0 / 1 and each output's cross-entropy weighs its
+    ``output_weight`` (``output_scale`` unused)."""
 
     x_train: torch.Tensor
     y_train: torch.Tensor
@@ -147,6 +160,36 @@ class Problem:
     output_scale: torch.Tensor
     x_test: torch.Tensor | None = None
     y_test: torch.Tensor | None = None
+    loss: str = "squared"
+    output_weight: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}: one of {', '.join(LOSSES)}")
+
+    @property
+    def logistic(self) -> bool:
+        """Whether the outputs are logits trained on the cross-entropy."""
+        return self.loss == "logistic"
+
+    def weight(self) -> torch.Tensor:
+        """Each output's weight in the logistic loss (1 where none is given)."""
+        if self.output_weight is None:
+            return torch.ones(self.y_train.shape[1], dtype=DTYPE)
+        return self.output_weight
+
+    def loss_sum(self, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The training loss summed over samples and outputs (what LM's steps must lower)."""
+        if self.logistic:
+            ce = torch.nn.functional.binary_cross_entropy_with_logits(out, y, reduction="none")
+            return torch.sum(ce * self.weight())
+        return torch.sum((out - y) ** 2)
+
+    def loss_mean(self, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The training loss per sample and output (Adam's)."""
+        if self.logistic:
+            return self.loss_sum(out, y) / y.numel()
+        return torch.mean((out - y) ** 2)
 
     @classmethod
     def from_numpy(
@@ -155,8 +198,10 @@ class Problem:
         validation: tuple[FloatArray, FloatArray],
         output_scale: FloatArray,
         test: tuple[FloatArray, FloatArray] | None = None,
+        loss: str = "squared",
+        output_weight: FloatArray | None = None,
     ) -> Problem:
-        """The split's arrays as float64 tensors (``test`` optional)."""
+        """The split's arrays as float64 tensors (``test`` and ``output_weight`` optional)."""
 
         def t(a: FloatArray) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), dtype=DTYPE)
@@ -169,6 +214,8 @@ class Problem:
             t(output_scale),
             t(test[0]) if test else None,
             t(test[1]) if test else None,
+            loss,
+            None if output_weight is None else t(output_weight),
         )
 
 
@@ -188,7 +235,10 @@ class _Monitor:
         self.elapsed_s: list[float] = []
 
     def _mse(self, theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> float:
-        residual = (forward(self.layout, theta, x) - y) * self.problem.output_scale
+        out = forward(self.layout, theta, x)
+        if self.problem.logistic:  # the mean weighted cross-entropy per sample and output
+            return float(self.problem.loss_sum(out, y)) / y.numel()
+        residual = (out - y) * self.problem.output_scale
         return float(torch.mean(residual * residual))
 
     def record(self, theta: torch.Tensor) -> bool:
@@ -230,15 +280,23 @@ def train_lm(
     mu = settings.mu_initial
     stop = "max_epochs"
     epoch = 0
+    weight = problem.weight()
     with torch.no_grad():
-        sse = float(torch.sum((forward(layout, theta, x) - y) ** 2))
+        sse = float(problem.loss_sum(forward(layout, theta, x), y))
         for epoch in range(1, max_epochs + 1):  # noqa: B007 - epoch is reported after the loop
             jtj = torch.zeros(layout.n_params, layout.n_params, dtype=DTYPE)
             jte = torch.zeros(layout.n_params, dtype=DTYPE)
             for s in range(0, x.shape[0], settings.chunk_rows):
                 out, jac = jacobian(layout, theta, x[s : s + settings.chunk_rows])
-                residual = (out - y[s : s + settings.chunk_rows]).reshape(-1)
-                jtj.addmm_(jac.T, jac)
+                target = y[s : s + settings.chunk_rows]
+                if problem.logistic:  # Gauss-Newton of the cross-entropy: J'WJ, J'(p - y)
+                    p = torch.sigmoid(out)
+                    residual = (weight * (p - target)).reshape(-1)
+                    curvature = (weight * p * (1.0 - p)).reshape(-1)
+                    jtj.addmm_(jac.T, jac * curvature[:, None])
+                else:  # squared: J'J, J'e
+                    residual = (out - target).reshape(-1)
+                    jtj.addmm_(jac.T, jac)
                 jte.addmv_(jac.T, residual)
             if float(torch.linalg.vector_norm(jte)) * 2.0 / x.shape[0] < settings.min_gradient:
                 stop = "min_gradient"
@@ -248,7 +306,7 @@ def train_lm(
                 if int(info) == 0:
                     step = torch.cholesky_solve(jte[:, None], factor)[:, 0]
                     candidate = theta - step
-                    sse_new = float(torch.sum((forward(layout, candidate, x) - y) ** 2))
+                    sse_new = float(problem.loss_sum(forward(layout, candidate, x), y))
                     if sse_new < sse:
                         theta, sse = candidate, sse_new
                         mu *= settings.mu_decrease
@@ -298,7 +356,7 @@ def train_adam(
         for s in range(0, x.shape[0], settings.batch_size):
             batch = order[s : s + settings.batch_size]
             optimiser.zero_grad(set_to_none=True)
-            loss = torch.mean((forward(layout, theta, x[batch]) - y[batch]) ** 2)
+            loss = problem.loss_mean(forward(layout, theta, x[batch]), y[batch])
             loss.backward()
             optimiser.step()
         if on_epoch:

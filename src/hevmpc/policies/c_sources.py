@@ -273,8 +273,8 @@ def dnn_full_data_text(policy: FullNeuralPolicy, horizon: int) -> str:
 #define PIL_DNN_MODE_N_FEATURES {len(mode_offsets)}
 {clamp("PIL_DNN", "split")}
 {clamp("PIL_DNN_MODE", "mode")}
-#define PIL_DNN_FULL_START_AT {c_double(policy.start_at)}
-#define PIL_DNN_FULL_STOP_BELOW {c_double(policy.stop_below)}
+#define PIL_DNN_FULL_START_AT {c_double(policy.start_at, infinity=True)}
+#define PIL_DNN_FULL_STOP_BELOW {c_double(policy.stop_below, infinity=True)}
 #define PIL_DNN_FULL_BREAK_EVEN_S {c_double(policy.break_even_idle_s)}
 #define PIL_DNN_FULL_TIME_TOLERANCE_S {c_double(TIME_TOLERANCE_S)}
 #define PIL_DNN_FULL_SAMPLE_TIME_S {c_double(policy.vehicle.sample_time_s)}

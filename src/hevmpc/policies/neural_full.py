@@ -9,10 +9,12 @@ state among them (``engine_on_time_s``: how long the engine has run, so that the
 request would cost is visible):
 
 - the *mode* network (``mode/`` in the policy folder) regresses the NMPC plan's engine state
-  (1 on, 0 off; least squares, its output a score): a stopped engine is asked on when its first
-  output is at least ``start_at``, a running one off below ``stop_below`` (``ModeThresholds``:
-  ``policy.json``'s ``mode_thresholds``, which a DAgger training calibrates in closed loop; else
-  ``START_AT``, ``STOP_BELOW``);
+  (1 on, 0 off; least squares, its output a score) or classifies it (``[training] mode_loss =
+  "logistic"``: its outputs logits, ``policy.json``'s ``mode_output`` "logit"; the thresholds are
+  then probabilities, compared as their logits): a stopped engine is asked on when its first
+  output's score is at least ``start_at``, a running one off below ``stop_below``
+  (``ModeThresholds``: ``policy.json``'s ``mode_thresholds``, which a DAgger training calibrates in
+  closed loop; else ``START_AT``, ``STOP_BELOW``);
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
   only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
   engine charges). The engine-on time input is clamped into its training range.
@@ -39,6 +41,7 @@ says which runs, and why.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 from dataclasses import dataclass, fields
@@ -74,6 +77,10 @@ MODE_DIR = "mode"
 """The mode network's folder inside a full-operation policy folder."""
 ON_THRESHOLD = 0.5
 """The score that separates on from off in training's agreement figure."""
+MODE_OUTPUT_KEY = "mode_output"
+"""``policy.json``'s entry of what the mode network gives: ``score`` (least squares; none named:
+the same) or ``logit`` (trained on the cross-entropy)."""
+MODE_OUTPUTS = ("score", "logit")
 MODE_THRESHOLDS_KEY = "mode_thresholds"
 """``policy.json``'s entry of the mode thresholds a training chose (``start_at``, ``stop_below``)."""
 START_AT = 0.7
@@ -132,6 +139,18 @@ class ModeThresholds:
         return cls(**values)
 
 
+def on_output(threshold: float, output: str) -> float:
+    """A threshold on the mode score (a probability where ``output`` is ``logit``) as the value
+    of the network's output it is compared with: the logit of it there (0 and 1: -inf and inf)."""
+    if output != "logit":
+        return threshold
+    if threshold <= 0.0:
+        return -math.inf
+    if threshold >= 1.0:
+        return math.inf
+    return math.log(threshold / (1.0 - threshold))
+
+
 def is_full_policy(policy_dir: str | Path) -> bool:
     """Whether a policy folder holds a full-operation policy (a mode network beside the split)."""
     return (Path(policy_dir) / MODE_DIR).is_dir()
@@ -180,7 +199,14 @@ class FullNeuralPolicy(Policy):
         self._rule = rule
         self._c = FullCandidates(vehicle, ENGINE_TORQUE_POINTS)
         self._dt = float(vehicle.sample_time_s)
+        self.mode_output = str(self.split.network.info.get(MODE_OUTPUT_KEY, "score"))
+        """What the mode network gives: ``score`` or ``logit`` (``MODE_OUTPUT_KEY``)."""
+        if self.mode_output not in MODE_OUTPUTS:
+            allowed = ", ".join(MODE_OUTPUTS)
+            key = f"policy.json {MODE_OUTPUT_KEY}"
+            raise InputError(f"{self.policy_dir}: {key} {self.mode_output!r}: one of {allowed}")
         self.thresholds = mode_thresholds or ModeThresholds.of_policy(self.split.network.info)
+        self._on_at = (self.start_at, self.stop_below)
         self._break_even_s = self.thresholds.braking_idle_share * self._c.break_even_idle_s
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
@@ -190,13 +216,15 @@ class FullNeuralPolicy(Policy):
 
     @property
     def start_at(self) -> float:
-        """A stopped engine is asked on at a mode score of at least this (``thresholds``)."""
-        return self.thresholds.start_at
+        """A stopped engine is asked on at a mode network output of at least this (``thresholds``,
+        on the output: the logit of the probability where ``mode_output`` is ``logit``)."""
+        return on_output(self.thresholds.start_at, self.mode_output)
 
     @property
     def stop_below(self) -> float:
-        """A running engine is asked off at a mode score below this (``thresholds``)."""
-        return self.thresholds.stop_below
+        """A running engine is asked off at a mode network output below this (``thresholds``, on
+        the output as ``start_at``)."""
+        return on_output(self.thresholds.stop_below, self.mode_output)
 
     @staticmethod
     def _time_clamp(network: Network) -> tuple[int, float, float]:
@@ -304,8 +332,7 @@ class FullNeuralPolicy(Policy):
             return self._take_over(obs, "box")
         score = float(self.mode.forward(xm[None, :])[0, 0])
         running = obs.engine_on_time_s > 0.0
-        t = self.thresholds
-        on = score >= t.stop_below if running else score >= t.start_at
+        on = score >= self._on_at[1] if running else score >= self._on_at[0]
         off_ok, _ = self._c.engine_off(obs)  # the motor alone, and the minimum on-time
         if not on and not off_ok:
             self.mode_overrides += 1
@@ -377,9 +404,10 @@ class FullNeuralPolicy(Policy):
                 "policy_dir": str(self.policy_dir / MODE_DIR),
                 "features": list(self.mode.features),
                 "hidden_layers": self.mode.hidden_layers,
+                "output": self.mode_output,
                 "on_threshold": ON_THRESHOLD,
-                "start_at": self.start_at,
-                "stop_below": self.stop_below,
+                "start_at": self.thresholds.start_at,
+                "stop_below": self.thresholds.stop_below,
                 "braking_idle_share": self.thresholds.braking_idle_share,
             },
             "out_of_range_fallbacks": self.fallbacks,
