@@ -207,6 +207,24 @@ def test_onnx_export_of_a_full_policy_gives_both_networks(full_dir, full_vehicle
     assert report["operation"] == "full" and report["parity"]["passed"]
 
 
+def test_a_logit_mode_network_exports_its_output_as_a_logit(full_dir, tmp_path) -> None:
+    pytest.importorskip("onnxruntime")
+    import shutil
+
+    import onnx
+
+    logit_dir = tmp_path / "logit"
+    shutil.copytree(full_dir, logit_dir)
+    meta = json.loads((logit_dir / "policy.json").read_text())
+    (logit_dir / "policy.json").write_text(json.dumps({**meta, "mode_output": "logit"}))
+    out = tmp_path / "onnx"
+    export_command(policy=logit_dir, fmt="onnx", out=out, force=False, quiet=True)
+    assert onnx.load(str(out / "mode.onnx")).graph.output[0].name == "engine_on_logit"
+    report = json.loads((out / "export.json").read_text())
+    assert report["networks"]["mode"]["mode_output"] == "logit"
+    assert "mode_output" not in report["networks"]["split"]
+
+
 def test_a_paper_export_has_no_full_operation_keys(policy_dir, tmp_path) -> None:
     export_command(policy=policy_dir, fmt="onnx", out=tmp_path / "o", force=False, quiet=True)
     report = json.loads((tmp_path / "o" / "export.json").read_text())

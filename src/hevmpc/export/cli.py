@@ -36,9 +36,10 @@ def _origin(network: Network, folder: Path) -> str:
 
 
 def _export_network(
-    network: Network, fmt: str, directory: Path, origin: str, role: str
+    network: Network, fmt: str, directory: Path, origin: str, role: str, mode_output: str = "score"
 ) -> tuple[list[Path], dict[str, Any]]:
-    """Write one network's files (``role``: paper, split or mode) and check them; (files, check)."""
+    """Write one network's files (``role``: paper, split or mode, whose ONNX output is named by
+    ``mode_output``) and check them; (files, check)."""
     from hevmpc.export import c_code, onnx_model, parity
 
     check: dict[str, Any]
@@ -56,7 +57,8 @@ def _export_network(
             if c_code.split_names(network) is c_code.FULL_SPLIT
             else onnx_model.FULL_SPLIT_U
         )
-        onnx_names = {"paper": onnx_model.PAPER, "split": split, "mode": onnx_model.FULL_MODE}[role]
+        mode = onnx_model.FULL_MODE_LOGIT if mode_output == "logit" else onnx_model.FULL_MODE
+        onnx_names = {"paper": onnx_model.PAPER, "split": split, "mode": mode}[role]
         files = [onnx_model.write_onnx(network, directory, origin, onnx_names)]
         if importlib.util.find_spec("onnxruntime") is None:
             check = {"skipped": "onnxruntime not installed"}
@@ -83,7 +85,7 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
     """Write the export of ``policy_dir`` into the existing ``directory``; return export.json."""
     from hevmpc.errors import InputError
     from hevmpc.export import parity
-    from hevmpc.policies.neural_full import MODE_DIR
+    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
@@ -96,7 +98,10 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
     else:
         mode = networks["mode"]
         files, split_check = _export_network(network, fmt, directory, origin, "split")
-        mode_files, mode_check = _export_network(mode, fmt, directory, _origin(mode, policy_dir), "mode")
+        mode_output = str(network.info.get(MODE_OUTPUT_KEY, "score"))
+        mode_files, mode_check = _export_network(
+            mode, fmt, directory, _origin(mode, policy_dir), "mode", mode_output
+        )
         files += mode_files
         check = parity.combined({"split": split_check, "mode": mode_check})
         full = {
@@ -109,6 +114,7 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
                     "features": list(net.features),
                     "horizon": net.horizon,
                     "hidden_layers": net.hidden_layers,
+                    **({MODE_OUTPUT_KEY: mode_output} if role == "mode" else {}),
                     "parity": role_check,
                 }
                 for role, net, folder, role_files, role_check in (

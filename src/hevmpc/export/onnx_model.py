@@ -13,7 +13,8 @@ take double.
 
 A full-operation policy folder gives two models with the same input: ``policy.onnx``, the split
 network (output ``engine_torque_nm``, or ``u`` for a split trained on u), and ``mode.onnx``,
-the mode network (output ``engine_on_score``) (``OnnxNames``).
+the mode network (output ``engine_on_score``, or ``engine_on_logit`` where its ``policy.json``'s
+``mode_output`` is ``logit``) (``OnnxNames``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,10 @@ FULL_SPLIT_U = OnnxNames(ONNX_FILE, "hevmpc_policy", OUTPUT_NAME, "full-operatio
 """A full-operation split network trained on u itself."""
 FULL_MODE = OnnxNames("mode.onnx", "hevmpc_mode", "engine_on_score", "full-operation DNN-MPC mode network")
 """A full-operation policy's mode network: the engine-state score (1 on, 0 off) per step."""
+FULL_MODE_LOGIT = OnnxNames(
+    "mode.onnx", "hevmpc_mode", "engine_on_logit", "full-operation DNN-MPC mode network"
+)
+"""A mode network trained on the logistic loss: the logit of the engine-on probability per step."""
 
 
 def build_model(network: Network, doc: str = "", names: OnnxNames = PAPER) -> object:
