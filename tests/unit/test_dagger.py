@@ -19,6 +19,8 @@ from hevmpc.learn.dagger import (
     LABELS_FILE,
     Expert,
     aggregate,
+    best_policy,
+    closed_loop_figures,
     kept_round,
     nmpc_sample,
     run_dagger,
@@ -188,6 +190,46 @@ def test_the_best_round_is_the_most_charge_sustaining_then_the_least_fuel():
     assert kept_round(rounds, "best") == 2 and kept_round(rounds, "last") == 3
     no_dp = [{"charge_sustaining": 1, "fuel_gap_soc_corrected_pct": g} for g in (0.4, 0.2, 0.3)]
     assert kept_round(no_dp, "best") == 1
+
+
+def _trained_meta(rounds, kept, calibrated=None):
+    """A policy.json's DAgger entries: its rounds' records, the kept one, a calibration's choice."""
+    meta = {"dagger": {"per_round": rounds, "kept_round": kept}}
+    if calibrated is not None:
+        chosen, grid = calibrated
+        meta["mode_thresholds"] = {**chosen, "grid": grid}
+    return meta
+
+
+def test_a_policy_is_judged_by_its_calibrated_point_else_its_kept_round():
+    rounds = [
+        {"charge_sustaining": 9, "vs_dp_eq_gap_points": 1.4},
+        {"charge_sustaining": 11, "vs_dp_eq_gap_points": 1.3},
+    ]
+    assert closed_loop_figures(_trained_meta(rounds, 1)) == rounds[1]
+    point = {"start_at": 0.8, "stop_below": 0.85, "braking_idle_share": 0.5}
+    grid = [
+        {
+            "start_at": 0.7,
+            "stop_below": 0.85,
+            "braking_idle_share": 0.5,
+            "charge_sustaining": 12,
+            "vs_dp_eq_gap_points": 2.0,
+        },
+        {**point, "charge_sustaining": 10, "vs_dp_eq_gap_points": 0.9},
+    ]
+    assert closed_loop_figures(_trained_meta(rounds, 1, (point, grid))) == grid[1]
+    assert closed_loop_figures({"hidden_layers": [10]}) is None
+
+
+def test_the_best_policy_is_the_most_charge_sustaining_then_the_least_fuel():
+    def meta(cs, gap):
+        return _trained_meta([{"charge_sustaining": cs, "vs_dp_eq_gap_points": gap}], 0)
+
+    assert best_policy([meta(11, 0.99), meta(12, 1.95), meta(12, 0.95)]) == 2
+    assert best_policy([meta(11, 0.99), meta(11, 0.99)]) == 0  # the first of equals
+    with pytest.raises(InputError, match="DAgger"):
+        best_policy([meta(11, 0.99), {"hidden_layers": [10]}])
 
 
 def test_keeping_the_best_round_returns_its_network_and_data(data_dir, two_rounds, tmp_path):

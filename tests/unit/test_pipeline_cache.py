@@ -144,3 +144,59 @@ def test_the_full_hybrid_study_ships_and_refuses_the_paper_lambda(tmp_path):
     path.write_text(text.replace('lambda_method = "costate"', 'lambda_method = "average_drive"'))
     with pytest.raises(InputError, match="lambda_method"):
         load_study(path)
+
+
+def _fake_trained(figures):
+    """A stand-in for the study's ``_trained``: writes a policy folder whose DAgger record is
+    ``figures[seed]`` (charge-sustaining rollouts, points to the NMPC), and its settings file."""
+
+    def trained(ctx, data, out, scratch, seed=None, structure=""):
+        seed = ctx.config.train.seed if seed is None else seed
+        cs, gap = figures[seed]
+        meta = {
+            "hyperparameters": {"chosen_neurons": [10], "seed": seed},
+            "dagger": {
+                "per_round": [{"charge_sustaining": cs, "vs_dp_eq_gap_points": gap, "fuel_gap_pct": gap}],
+                "kept_round": 0,
+            },
+        }
+        out.mkdir(parents=True)
+        (out / "policy.json").write_text(json.dumps(meta))
+        (out.parent / f"{out.name}_settings.toml").write_text(f"# seed {seed}\n")
+        return meta
+
+    return trained
+
+
+@pytest.mark.parametrize("choose", [False, True])
+def test_choose_seed_makes_the_best_seed_s_network_the_study_s_policy(tmp_path, monkeypatch, choose):
+    from hevmpc.experiments import stages
+    from hevmpc.experiments.pipeline import StageContext
+
+    config = load_study("full_hybrid")
+    config = config.model_copy(
+        update={
+            "train": config.train.model_copy(update={"seed": 11, "choose_seed": choose}),
+            "ablation": config.ablation.model_copy(update={"dnn_seeds": [12, 13]}),
+        }
+    )
+    monkeypatch.setattr(stages, "_trained", _fake_trained({11: (11, 0.99), 12: (12, 0.95), 13: (12, 1.95)}))
+    ctx = StageContext(config, tmp_path, {"collect": tmp_path / "collect"}, quiet=True)
+    summary = stages._train(ctx)
+
+    def seed_of(name):
+        return json.loads((tmp_path / name / "policy.json").read_text())["hyperparameters"]["seed"]
+
+    if not choose:
+        assert "seed_choice" not in summary and seed_of("policy") == 11
+        assert stages.policy_seeds(config, tmp_path) == [12, 13]
+        return
+    assert summary["seed_choice"]["seed"] == 12 and set(summary["seed_choice"]["figures"]) == {
+        "11",
+        "12",
+        "13",
+    }
+    assert seed_of("policy") == 12 and seed_of("policy_seed11") == 11 and seed_of("policy_seed13") == 13
+    assert (tmp_path / "policy_settings.toml").read_text() == "# seed 12\n"
+    assert not (tmp_path / "policy_seed12").exists()
+    assert stages.policy_seeds(config, tmp_path) == [11, 13]

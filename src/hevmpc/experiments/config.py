@@ -81,6 +81,10 @@ class TrainConfig(_Section):
     """The DAgger round kept as the policy (``[dagger] keep``); None: ``default_train.toml``'s."""
     mode_loss: Literal["squared", "logistic"] | None = None
     """Full operation: the mode network's loss (``[training] mode_loss``); None: ``default_train.toml``'s."""
+    choose_seed: bool = False
+    """The study's policy is the best of ``seed``'s and ``[ablation] dnn_seeds``' networks by their
+    DAgger rollouts on the trained drives (``hevmpc.learn.dagger.best_policy``: the most
+    charge-sustaining, then the least fuel), the others the seeds' spread; False: ``seed``'s."""
 
 
 class EvaluateConfig(_Section):

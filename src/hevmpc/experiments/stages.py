@@ -148,11 +148,15 @@ def _collected(
 def _train(ctx: StageContext) -> dict[str, Any]:
     """The network by the structure search (``[train]``), and one more per ``[ablation] dnn_seeds``
     on the structure the search chose (``policy_seed<S>``; in full operation each network's), for
-    the spread over seeds."""
+    the spread over seeds. With ``[train] choose_seed`` the best of them by its DAgger rollouts
+    on the trained drives is the study's ``policy`` and the search's seed becomes a
+    ``policy_seed<S>`` (``seed_choice`` in the summary)."""
+    from hevmpc.learn.dagger import best_policy, closed_loop_figures
     from hevmpc.policies.neural_full import MODE_DIR
 
     scratch = ctx.work_dir or ctx.out_dir / ".work"
     data = ctx.inputs["collect"] / DATASET_DIR
+    c = ctx.config.train
     policy = _trained(ctx, data, ctx.out_dir / POLICY_DIR, scratch)
     summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
     if "dagger" in policy:
@@ -161,11 +165,37 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     chosen = policy["hyperparameters"]["chosen_neurons"]
     mode = ctx.out_dir / POLICY_DIR / MODE_DIR / "policy.json"  # full operation: the mode network's own
     mode_hidden = f"mode_hidden = {json.loads(mode.read_text())['hidden_layers']}\n" if mode.exists() else ""
+    metas = {c.seed: policy}
     for seed in ctx.config.ablation.dnn_seeds:
         structure = f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n{mode_hidden}\n"
         extra = _trained(ctx, data, ctx.out_dir / f"{POLICY_DIR}_seed{seed}", scratch, seed, structure)
         summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
+        metas[seed] = extra
+    if c.choose_seed:
+        seeds = list(metas)
+        best = seeds[best_policy([metas[s] for s in seeds])]
+        summary["seed_choice"] = {
+            "seed": best,
+            "rule": "the most charge-sustaining DAgger rollouts on the trained drives, then the least gap",
+            "figures": {str(s): closed_loop_figures(metas[s]) for s in seeds},
+        }
+        if best != c.seed:  # the chosen network becomes the study's policy, the search's a seed's
+            _swap(ctx.out_dir, POLICY_DIR, f"{POLICY_DIR}_seed{best}", f"{POLICY_DIR}_seed{c.seed}")
     return summary
+
+
+def _swap(folder: Path, policy: str, chosen: str, former: str) -> None:
+    """Rename ``policy`` (and its settings file) to ``former``, then ``chosen`` to ``policy``."""
+    for suffix in ("", "_settings.toml"):
+        (folder / f"{policy}{suffix}").rename(folder / f"{former}{suffix}")
+        (folder / f"{chosen}{suffix}").rename(folder / f"{policy}{suffix}")
+
+
+def policy_seeds(config: StudyConfig, train_dir: Path) -> list[int]:
+    """The seeds of the study's ``policy_seed<S>`` networks in ``train_dir``: ``[ablation]
+    dnn_seeds``, or with ``[train] choose_seed`` every seed but the chosen one's."""
+    seeds = [config.train.seed, *config.ablation.dnn_seeds]
+    return [s for s in dict.fromkeys(seeds) if (train_dir / f"{POLICY_DIR}_seed{s}").is_dir()]
 
 
 def _trained(
@@ -276,7 +306,7 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     if "dnn" in c.strategies and train_dir:
         runs += [
             ("dnn", f"seed {seed}", {"policy_dir": str(train_dir / f"{POLICY_DIR}_seed{seed}")})
-            for seed in a.dnn_seeds
+            for seed in policy_seeds(ctx.config, train_dir)
         ]
     jobs = []
     for cycle, drive_set_name in cycles:
@@ -354,7 +384,8 @@ FORECAST_POLICIES_DIR = "policies"
 
 
 def _forecast_trained_policy(ctx: StageContext, scratch: Path, kind: str, predictor: str | None) -> Path:
-    """The study's collection and training (``_collected``, ``_trained``) again with the NMPC
+    """The study's collection and training (``_collected``, ``_trained``, with the seed of the
+    study's policy: ``[train] seed`` or the one ``choose_seed`` chose) again with the NMPC
     previewing the ``kind`` forecast: the network its deployment with that forecast would get.
     Both kept in the scratch (a resumed stage goes on from the dataset or the policy)."""
     out = scratch / FORECAST_POLICIES_DIR / kind
@@ -365,7 +396,11 @@ def _forecast_trained_policy(ctx: StageContext, scratch: Path, kind: str, predic
         ctx.log(f"preview: collecting with the {kind} forecast, then training the DNN on it")
     _collected(ctx, data, kind, predictor)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _trained(ctx, data, out, scratch / f"training_{kind}")
+    seed = None
+    if "train" in ctx.inputs:
+        meta = json.loads((ctx.inputs["train"] / POLICY_DIR / "policy.json").read_text())
+        seed = int(meta["hyperparameters"]["seed"])
+    _trained(ctx, data, out, scratch / f"training_{kind}", seed)
     return out
 
 

@@ -59,7 +59,7 @@ from hevmpc.learn.dataset import STATUS_OK, Dataset, samples_frame
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
 from hevmpc.policies.features import output_names
-from hevmpc.policies.neural_full import ModeThresholds
+from hevmpc.policies.neural_full import MODE_THRESHOLDS_KEY, ModeThresholds
 from hevmpc.vehicle.vehicle import Vehicle
 
 IDENTITY_FILE = "dagger.json"
@@ -584,6 +584,32 @@ def kept_round(rounds: Sequence[dict[str, Any]], keep: str) -> int:
     if keep == "last":
         return len(rounds) - 1
     return min(range(len(rounds)), key=lambda r: _ranking(rounds[r]))
+
+
+def closed_loop_figures(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """A DAgger-trained policy's rollouts on its training drives as it is deployed (``policy.json``
+    as ``meta``): the calibration's chosen grid point where its mode thresholds were calibrated,
+    else the kept round's record; None for a policy trained without DAgger."""
+    dagger = meta.get("dagger")
+    if not dagger:
+        return None
+    calibration = meta.get(MODE_THRESHOLDS_KEY) or {}
+    names = [f.name for f in fields(ModeThresholds)]
+    for point in calibration.get("grid", []):
+        if all(point[n] == calibration[n] for n in names):
+            return dict(point)
+    record: dict[str, Any] = dagger["per_round"][dagger["kept_round"]]
+    return record
+
+
+def best_policy(metas: Sequence[dict[str, Any]]) -> int:
+    """The index of the best of several DAgger-trained policies (``policy.json`` each) by their
+    ``closed_loop_figures``: the most charge-sustaining rollouts, then the least fuel gap (the
+    rule that keeps a round and calibrates the thresholds); the first of equals."""
+    figures = [closed_loop_figures(m) for m in metas]
+    if any(f is None for f in figures):
+        raise InputError("choosing among policies needs each trained with DAgger (its rollouts)")
+    return min(range(len(metas)), key=lambda i: _ranking(figures[i] or {}))
 
 
 def _ranking(point: dict[str, Any]) -> tuple[int, float]:
