@@ -189,13 +189,13 @@ def test_choose_seed_makes_the_best_seed_s_network_the_study_s_policy(tmp_path, 
 
     if not choose:
         assert "seed_choice" not in summary and seed_of("policy") == 11
+        assert summary["dagger_fuel_gap_pct"] == [0.99]
         assert stages.policy_seeds(config, tmp_path) == [12, 13]
         return
-    assert summary["seed_choice"]["seed"] == 12 and set(summary["seed_choice"]["figures"]) == {
-        "11",
-        "12",
-        "13",
-    }
+    choice = summary["seed_choice"]
+    assert choice["seed"] == 12 and set(choice["figures"]) == {"11", "12", "13"}
+    assert summary["dagger_fuel_gap_pct"] == [0.95]  # the chosen policy's, the others' errors beside it
+    assert {"validation_error_seed11", "validation_error_seed13"} <= set(summary)
     assert seed_of("policy") == 12 and seed_of("policy_seed11") == 11 and seed_of("policy_seed13") == 13
     assert (tmp_path / "policy_settings.toml").read_text() == "# seed 12\n"
     assert not (tmp_path / "policy_seed12").exists()

@@ -158,30 +158,33 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     data = ctx.inputs["collect"] / DATASET_DIR
     c = ctx.config.train
     policy = _trained(ctx, data, ctx.out_dir / POLICY_DIR, scratch)
-    summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
-    if "dagger" in policy:
-        summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
-        summary["dagger_kept_round"] = policy["dagger"].get("kept_round")
     chosen = policy["hyperparameters"]["chosen_neurons"]
     mode = ctx.out_dir / POLICY_DIR / MODE_DIR / "policy.json"  # full operation: the mode network's own
     mode_hidden = f"mode_hidden = {json.loads(mode.read_text())['hidden_layers']}\n" if mode.exists() else ""
     metas = {c.seed: policy}
     for seed in ctx.config.ablation.dnn_seeds:
         structure = f"[structure]\ninitial_hidden = {list(chosen)}\nmax_growth = 0\n{mode_hidden}\n"
-        extra = _trained(ctx, data, ctx.out_dir / f"{POLICY_DIR}_seed{seed}", scratch, seed, structure)
-        summary[f"validation_error_seed{seed}"] = extra.get("validation_error")
-        metas[seed] = extra
+        metas[seed] = _trained(ctx, data, ctx.out_dir / f"{POLICY_DIR}_seed{seed}", scratch, seed, structure)
+    best = c.seed
+    choice: dict[str, Any] = {}
     if c.choose_seed:
         seeds = list(metas)
         best = seeds[best_policy([metas[s] for s in seeds])]
-        summary["seed_choice"] = {
+        choice["seed_choice"] = {
             "seed": best,
             "rule": "the most charge-sustaining DAgger rollouts on the trained drives, then the least gap",
             "figures": {str(s): closed_loop_figures(metas[s]) for s in seeds},
         }
         if best != c.seed:  # the chosen network becomes the study's policy, the search's a seed's
             _swap(ctx.out_dir, POLICY_DIR, f"{POLICY_DIR}_seed{best}", f"{POLICY_DIR}_seed{c.seed}")
-    return summary
+    # the study's policy's figures, then the other seeds' validation errors
+    policy = metas[best]
+    summary: dict[str, Any] = {k: policy[k] for k in ("validation_error", "test_error") if k in policy}
+    if "dagger" in policy:
+        summary["dagger_fuel_gap_pct"] = [r["fuel_gap_pct"] for r in policy["dagger"]["per_round"]]
+        summary["dagger_kept_round"] = policy["dagger"].get("kept_round")
+    summary |= {f"validation_error_seed{s}": m.get("validation_error") for s, m in metas.items() if s != best}
+    return summary | choice
 
 
 def _swap(folder: Path, policy: str, chosen: str, former: str) -> None:

@@ -245,8 +245,9 @@ def ablation_table(results: list[dict[str, Any]]) -> Table | None:
         rows,
         "nmpc: the study's NMPC (N = 10, smooth model, co-state lambda); N=k: the same at horizon k; "
         "polynomial: the paper's Eq. 2 prediction model; paper lambda: the paper's Eq. 7 fit on the averaged "
-        "drive. dnn seed S: the chosen structure retrained with seed S (mean +- standard deviation over "
-        "seeds).",
+        "drive. dnn seed S: the network of training seed S on the chosen structure (mean +- standard "
+        "deviation over seeds; dnn is [train] seed's, or with [train] choose_seed the best seed's by its "
+        "rollouts on the trained drives).",
     )
 
 
