@@ -237,7 +237,7 @@ class _Monitor:
     def _mse(self, theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> float:
         out = forward(self.layout, theta, x)
         if self.problem.logistic:  # the mean weighted cross-entropy per sample and output
-            return float(self.problem.loss_sum(out, y)) / y.numel()
+            return float(self.problem.loss_mean(out, y))
         residual = (out - y) * self.problem.output_scale
         return float(torch.mean(residual * residual))
 
