@@ -1,6 +1,7 @@
 """Stages cached by content: a change recomputes that stage and those after it, and no other."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -74,6 +75,16 @@ def test_study_file_rejects_unknown_keys(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text("[drives]\nroute = 'default'\nn_drive = 3\n")
     with pytest.raises(InputError, match="drives"):
+        load_study(path)
+
+
+def test_choosing_a_seed_without_dagger_rounds_is_refused(tmp_path):
+    from hevmpc import experiments
+
+    shipped = Path(experiments.__file__).parent / "full_hybrid.toml"
+    path = tmp_path / "s.toml"
+    path.write_text(shipped.read_text().replace("dagger_rounds = 3", "dagger_rounds = 0"))
+    with pytest.raises(InputError, match="choose_seed"):
         load_study(path)
 
 

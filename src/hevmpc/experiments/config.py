@@ -86,6 +86,14 @@ class TrainConfig(_Section):
     DAgger rollouts on the trained drives (``hevmpc.learn.dagger.best_policy``: the most
     charge-sustaining, then the least fuel), the others the seeds' spread; False: ``seed``'s."""
 
+    @model_validator(mode="after")
+    def _check_choice(self) -> TrainConfig:
+        if self.choose_seed and self.dagger_rounds == 0:
+            raise ValueError(
+                "choose_seed compares the seeds by their DAgger rollouts: dagger_rounds = 0 has none"
+            )
+        return self
+
 
 class EvaluateConfig(_Section):
     """``[evaluate]``: the strategies compared, the standard cycles beside the drives, the initial SOC."""
