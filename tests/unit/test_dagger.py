@@ -172,6 +172,15 @@ def test_rounds_aggregate_and_keep_the_split(two_rounds):
     assert aggregate(dataset, [frame]).n_samples == dataset.n_samples + int((frame["status"] == "ok").sum())
 
 
+def test_each_rollout_carries_its_net_energy_change_and_the_count_agrees(two_rounds):
+    _, _, _, outcome = two_rounds
+    for r in outcome.rounds:
+        runs = r["runs"]
+        assert all(np.isfinite(a["nec_pct"]) for a in runs)
+        assert [a["charge_sustaining"] for a in runs] == [abs(a["nec_pct"]) <= 1.0 for a in runs]
+        assert r["charge_sustaining"] == sum(abs(a["nec_pct"]) <= 1.0 for a in runs)
+
+
 def test_a_kept_round_is_resumed(two_rounds):
     dataset, expert, scratch, outcome = two_rounds
     lines: list[str] = []

@@ -162,7 +162,8 @@ class Rollout:
 
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
-    """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks) and rows."""
+    """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks, J1711's NEC)
+    and rows."""
     from hevmpc.policies.neural_full import dnn_policy
     from hevmpc.preview import make_forecaster
     from hevmpc.sim.simulator import simulate
@@ -187,6 +188,7 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
         "soc_final": summary["soc_final"],
         "fallbacks": summary["fallbacks"],
         "charge_sustaining": summary["charge_sustaining"],
+        "nec_pct": summary["nec_pct"],
     }
     if job.dp_reference:
         from hevmpc.dp.reference import dp_reference
