@@ -108,6 +108,10 @@ def main() -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="rollout processes for --grid (default 2)")
     args = parser.parse_args()
+    if not (args.run / "stages" / "evaluate" / "results.json").is_file():
+        parser.error(
+            f"{args.run}: no evaluate stage (stages/evaluate/results.json): give a study's --out folder"
+        )
     evaluate_spread(args.run)
     if args.grid:
         grid_spread(args.run, args.workers)
