@@ -146,13 +146,20 @@ def with_distance_guard(folder, threshold: float):
 
 
 @needs_gcc
-@pytest.mark.parametrize(("name", "ood"), [("rule", "box"), ("dnn", "box"), ("dnn", "mahalanobis")])
+@pytest.mark.parametrize(
+    ("name", "ood"), [("rule", "box"), ("dnn", "box"), ("dnn", "mahalanobis"), ("dnn", "box, SOC gain")]
+)
 def test_full_ports_equal_the_python_policies(name, ood, full, full_dir, tmp_path) -> None:
     """On WLTC 3 from the lower to the upper SOC bound, the engine off, just started, within and
-    past the minimum on-time: the same u (1e-9), engine state and fallback, step after step."""
+    past the minimum on-time: the same u (1e-9), engine state and fallback, step after step (also
+    with the mode network's SOC gain)."""
     folder = full_dir
     if ood == "mahalanobis":
         folder = with_distance_guard(shutil.copytree(full_dir, tmp_path / "guarded"), threshold=6.0)
+    if ood == "box, SOC gain":
+        folder = shutil.copytree(full_dir, tmp_path / "gain")
+        meta = json.loads((folder / "policy.json").read_text())
+        (folder / "policy.json").write_text(json.dumps({**meta, "mode_soc_gain": 0.5}))
     ctrl = controller(name, full, folder)
     built = toolchain.build(
         toolchain.toolchain("host"), ctrl.files, tmp_path, ctrl.harness_sources, ctrl.controller_sources
@@ -160,6 +167,8 @@ def test_full_ports_equal_the_python_policies(name, ood, full, full_dir, tmp_pat
     python = ctrl.python_policy
     battery = full.params.battery
     worst, decided, engine = 0.0, 0, set()
+    plain = FullNeuralPolicy(full, full_dir, backend="numpy") if ood == "box, SOC gain" else None
+    moved = 0  # steps the SOC gain changed (engine state or split)
     with ControllerProcess(
         [str(built.binary)], ctrl.layout, stderr_path=tmp_path / "stderr", cwd=tmp_path, timeout_s=20
     ) as process:
@@ -181,6 +190,8 @@ def test_full_ports_equal_the_python_policies(name, ood, full, full_dir, tmp_pat
                     assert reply.engine_on == decision.engine_on, (soc, on_time, obs.step)
                     assert reply.fallback == decision.fallback, (soc, on_time, obs.step)
                     decided += obs.moving and obs.demand_torque_nm > 0
+                    if plain is not None:
+                        moved += plain.decide(obs) != decision
                     engine.add(decision.engine_on)
     assert decided > 1000
     # the DNN leaves the engine to the plant once a braking engine has idled its break-even time
@@ -188,7 +199,11 @@ def test_full_ports_equal_the_python_policies(name, ood, full, full_dir, tmp_pat
     assert worst <= ctrl.tolerance, worst
     if name == "dnn":  # the safety layer moved splits and forced modes, the guard fell back
         assert isinstance(python, FullNeuralPolicy)
-        assert python.split.projections > 0 and python.mode_overrides > 0 and python.fallbacks > 0
+        assert python.mode_soc_gain == (0.5 if ood == "box, SOC gain" else 0.0)
+        # (with the gain, the SOC bounds read outside the mode network's box: the rule, no projection)
+        projected = python.split.projections > 0 or ood == "box, SOC gain"
+        assert (moved > 0) == (plain is not None)
+        assert projected and python.mode_overrides > 0 and python.fallbacks > 0
         assert (python.split.fallbacks_by_cause["distance"] > 0) == (ood == "mahalanobis")
 
 

@@ -216,13 +216,17 @@ def test_a_logit_mode_network_exports_its_output_as_a_logit(full_dir, tmp_path) 
     logit_dir = tmp_path / "logit"
     shutil.copytree(full_dir, logit_dir)
     meta = json.loads((logit_dir / "policy.json").read_text())
-    (logit_dir / "policy.json").write_text(json.dumps({**meta, "mode_output": "logit"}))
+    (logit_dir / "policy.json").write_text(json.dumps({**meta, "mode_output": "logit", "mode_soc_gain": 1.5}))
     out = tmp_path / "onnx"
     export_command(policy=logit_dir, fmt="onnx", out=out, force=False, quiet=True)
     assert onnx.load(str(out / "mode.onnx")).graph.output[0].name == "engine_on_logit"
     report = json.loads((out / "export.json").read_text())
     assert report["networks"]["mode"]["mode_output"] == "logit"
-    assert "mode_output" not in report["networks"]["split"]
+    assert report["networks"]["mode"]["mode_soc_gain"] == 1.5  # the deployer's SOC transform
+    assert (
+        "mode_output" not in report["networks"]["split"]
+        and "mode_soc_gain" not in report["networks"]["split"]
+    )
 
 
 def test_a_paper_export_has_no_full_operation_keys(policy_dir, tmp_path) -> None:

@@ -24,6 +24,7 @@ from hevmpc.policies.neural import NeuralPolicy
 from hevmpc.policies.neural_full import (
     MODE_DIR,
     MODE_OUTPUT_KEY,
+    MODE_SOC_GAIN_KEY,
     MODE_THRESHOLDS_KEY,
     FullNeuralPolicy,
     ModeThresholds,
@@ -167,6 +168,51 @@ def test_a_logit_mode_network_compares_its_thresholds_as_logits(tmp_path, full, 
         FullNeuralPolicy(full, logit)
 
 
+def test_a_soc_gain_makes_the_mode_network_read_a_larger_deviation(tmp_path, full, urban):
+    """``mode_soc_gain`` k: at every traction step the mode network reads soc_ref + (1 + k)(SOC -
+    soc_ref) and the split network the SOC itself; the C port decides as NumPy; it comes from
+    policy.json unless given, absent is 0, and anything but a number of at least 0 is refused."""
+    from hevmpc.policies.c_sources import dnn_full_data_text
+
+    folder = random_full_policy(tmp_path, full, 1)
+    plain = FullNeuralPolicy(full, folder, backend="numpy")
+    assert plain.mode_soc_gain == 0.0 and plain.mode_soc_feedback[0] == -1
+    assert "#define PIL_DNN_MODE_SOC_INDEX -1" in dnn_full_data_text(plain, HORIZON)
+    ref = full.params.battery.soc_reference
+    policy = FullNeuralPolicy(full, folder, backend="numpy", mode_soc_gain=3.0)
+    i_mode, i_split = policy.mode.features.index("soc"), policy.split.features.names.index("soc")
+    assert policy.mode_soc_feedback == (i_mode, ref, 4.0)
+    assert f"#define PIL_DNN_MODE_SOC_INDEX {i_mode}" in dnn_full_data_text(policy, HORIZON)
+    seen = []
+    features = policy._features
+
+    def spy(obs):
+        x, xm = features(obs)
+        seen.append((obs.soc, x[i_split], xm[i_mode]))
+        return x, xm
+
+    policy._features = spy  # type: ignore[method-assign]
+    trace = simulate(urban, policy, soc0=0.55)
+    soc, split_read, mode_read = np.array(seen).T
+    assert len(seen) > 50 and np.ptp(soc) > 0.0
+    assert np.array_equal(split_read, soc)
+    assert np.allclose(mode_read, ref + 4.0 * (soc - ref), rtol=0, atol=1e-15)
+    assert not np.array_equal(trace["engine_on"], simulate(urban, plain, soc0=0.55)["engine_on"])
+    meta = json.loads((folder / "policy.json").read_text())
+    (folder / "policy.json").write_text(json.dumps({**meta, MODE_SOC_GAIN_KEY: 3.0}))
+    for backend in ("numpy", "auto"):
+        again = simulate(urban, FullNeuralPolicy(full, folder, backend=backend), soc0=0.55)
+        assert np.array_equal(again["engine_on"], trace["engine_on"])
+        assert np.allclose(again["u"], trace["u"], rtol=0, atol=1e-9)  # C and NumPy sums
+    assert FullNeuralPolicy(full, folder).describe()["mode_network"]["soc_gain"] == 3.0
+    for bad in (-1.0, "high", True, float("nan")):
+        (folder / "policy.json").write_text(json.dumps({**meta, MODE_SOC_GAIN_KEY: bad}))
+        with pytest.raises(InputError, match=r"policy\.json mode_soc_gain"):
+            FullNeuralPolicy(full, folder)
+    with pytest.raises(InputError, match=r"mode_soc_gain -0\.5"):
+        FullNeuralPolicy(full, folder, mode_soc_gain=-0.5)
+
+
 def test_paper_policies_stay_paper(tmp_path, full):
     folder = random_full_policy(tmp_path, full, 5)
     shutil.rmtree(folder / MODE_DIR)
@@ -190,6 +236,7 @@ def test_collect_and_train_in_full_operation(tmp_path, full):
     (tmp_path / "train.toml").write_text("[structure]\nmode_hidden = [4, 4, 2]\n")
     meta = train_policy(tmp_path / "data", tmp_path / "policy", quick=True, config=tmp_path / "train.toml")
     assert meta["operation"] == "full" and 0.0 <= meta["mode_test_agreement"] <= 1.0
+    assert meta[MODE_SOC_GAIN_KEY] == 0.0  # [training] mode_soc_gain's default: none
     mode_meta = json.loads((tmp_path / "policy" / MODE_DIR / "policy.json").read_text())
     assert mode_meta["training_data"]["samples"] == data.n_samples
     assert mode_meta["hidden_layers"] == [4, 4, 2] != meta["hidden_layers"]

@@ -179,6 +179,38 @@ def _fake_trained(figures):
     return trained
 
 
+@pytest.mark.parametrize(("loss", "gain"), [(None, None), ("logistic", None), ("logistic", 1.5), (None, 0.5)])
+def test_the_study_hands_the_mode_network_s_settings_to_the_training(tmp_path, monkeypatch, loss, gain):
+    """``[train] mode_loss`` and ``mode_soc_gain`` reach ``[training]`` of the settings the stage
+    trains with; unset, default_train.toml's stand."""
+    from hevmpc.experiments import stages
+    from hevmpc.experiments.pipeline import StageContext
+    from hevmpc.learn import train
+    from hevmpc.learn.config import load_train_config
+
+    config = load_study("full_hybrid")
+    config = config.model_copy(
+        update={"train": config.train.model_copy(update={"mode_loss": loss, "mode_soc_gain": gain})}
+    )
+    seen = {}
+    monkeypatch.setattr(train, "train_policy", lambda data, out, config, **_: seen.update(path=config) or {})
+    ctx = StageContext(config, tmp_path, {"drives": tmp_path / "drives"}, quiet=True)
+    stages._trained(ctx, tmp_path / "data", tmp_path / "policy", tmp_path / "scratch")
+    training = load_train_config(seen["path"]).training
+    assert training.mode_loss == (loss or "squared")
+    assert training.mode_soc_gain == (gain or 0.0)
+
+
+def test_a_negative_mode_soc_gain_is_refused_at_load(tmp_path):
+    from hevmpc import experiments
+
+    shipped = Path(experiments.__file__).parent / "full_hybrid.toml"
+    path = tmp_path / "s.toml"
+    path.write_text(shipped.read_text().replace("[train]\n", "[train]\nmode_soc_gain = -1.0\n"))
+    with pytest.raises(InputError, match="mode_soc_gain"):
+        load_study(path)
+
+
 @pytest.mark.parametrize("choose", [False, True])
 def test_choose_seed_makes_the_best_seed_s_network_the_study_s_policy(tmp_path, monkeypatch, choose):
     from hevmpc.experiments import stages

@@ -81,6 +81,9 @@ class TrainConfig(_Section):
     """The DAgger round kept as the policy (``[dagger] keep``); None: ``default_train.toml``'s."""
     mode_loss: Literal["squared", "logistic"] | None = None
     """Full operation: the mode network's loss (``[training] mode_loss``); None: ``default_train.toml``'s."""
+    mode_soc_gain: float | None = Field(default=None, ge=0.0)
+    """Full operation: the SOC gain on the mode network's input (``[training] mode_soc_gain``);
+    None: ``default_train.toml``'s (0, none)."""
     choose_seed: bool = False
     """The study's policy is the best of ``seed``'s and ``[ablation] dnn_seeds``' networks by their
     DAgger rollouts on the trained drives (``hevmpc.learn.dagger.best_policy``: the most

@@ -206,16 +206,18 @@ def _trained(
 ) -> dict[str, Any]:
     """The study's network (``[train]``: the structure search or ``structure``'s settings, its
     inputs, detector and seed (or ``seed``); DAgger's ``dagger_rounds`` and ``dagger_keep`` and the
-    mode network's ``mode_loss``, else as default_train.toml sets them, rolling out on the trained
-    drives, resumed from ``scratch``) trained on ``data`` into ``out`` (its settings file beside
-    it); the policy's metadata."""
+    mode network's ``mode_loss`` and ``mode_soc_gain``, else as default_train.toml sets them,
+    rolling out on the trained drives, resumed from ``scratch``) trained on ``data`` into ``out``
+    (its settings file beside it); the policy's metadata."""
     from hevmpc.learn.train import train_policy
 
     c = ctx.config.train
     seed = c.seed if seed is None else seed
     settings = out.parent / f"{out.name}_settings.toml"
     keep = "" if c.dagger_keep is None else f"[dagger]\nkeep = {json.dumps(c.dagger_keep)}\n"
-    loss = "" if c.mode_loss is None else f"[training]\nmode_loss = {json.dumps(c.mode_loss)}\n"
+    training = {"mode_loss": c.mode_loss, "mode_soc_gain": c.mode_soc_gain}
+    given = "".join(f"{k} = {json.dumps(v)}\n" for k, v in training.items() if v is not None)
+    loss = f"[training]\n{given}" if given else ""
     settings.write_text(f"{structure}{keep}{loss}[policy]\nood = {json.dumps(c.ood)}\n")
     return train_policy(
         data,

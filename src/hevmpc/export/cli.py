@@ -85,7 +85,7 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
     """Write the export of ``policy_dir`` into the existing ``directory``; return export.json."""
     from hevmpc.errors import InputError
     from hevmpc.export import parity
-    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY
+    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY, MODE_SOC_GAIN_KEY
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
@@ -114,7 +114,15 @@ def export_policy(policy_dir: Path, fmt: str, directory: Path) -> dict[str, Any]
                     "features": list(net.features),
                     "horizon": net.horizon,
                     "hidden_layers": net.hidden_layers,
-                    **({MODE_OUTPUT_KEY: mode_output} if role == "mode" else {}),
+                    **(
+                        {
+                            MODE_OUTPUT_KEY: mode_output,
+                            # the SOC the mode network reads: soc_ref + (1 + gain)(SOC - soc_ref)
+                            MODE_SOC_GAIN_KEY: float(network.info.get(MODE_SOC_GAIN_KEY, 0.0)),
+                        }
+                        if role == "mode"
+                        else {}
+                    ),
                     "parity": role_check,
                 }
                 for role, net, folder, role_files, role_check in (

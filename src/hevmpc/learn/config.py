@@ -115,6 +115,11 @@ class TrainingSettings(_Frozen):
     """Full operation's mode network: ``squared`` regresses the plan's engine state (its output a
     score), ``logistic`` classifies it (outputs logits, the binary cross-entropy of their sigmoids;
     the policy's thresholds are then probabilities; docs/learn.md, "The mode network's loss")."""
+    mode_soc_gain: float = Field(default=0.0, ge=0.0)
+    """Full operation: the SOC gain k on the mode network's input, written into ``policy.json``
+    (``mode_soc_gain``) before DAgger's rollouts and the calibration run it: the network reads
+    soc_ref + (1 + k) (SOC - soc_ref), holding the charge tighter at some fuel; 0 (the default):
+    none (docs/learn.md, "Where the last J1711 miss comes from")."""
     lm: LmSettings
     adam: AdamSettings
 

@@ -162,8 +162,8 @@ class Rollout:
 
 
 def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
-    """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks, J1711's NEC)
-    and rows."""
+    """Simulate ``job``; its summary (fuel, SOC-corrected fuel, final SOC, fallbacks, J1711's NEC,
+    engine starts) and rows."""
     from hevmpc.policies.neural_full import dnn_policy
     from hevmpc.preview import make_forecaster
     from hevmpc.sim.simulator import simulate
@@ -189,6 +189,7 @@ def run_rollout(job: Rollout) -> tuple[dict[str, Any], list[Any]]:
         "fallbacks": summary["fallbacks"],
         "charge_sustaining": summary["charge_sustaining"],
         "nec_pct": summary["nec_pct"],
+        "engine_starts": summary["engine_starts"],
     }
     if job.dp_reference:
         from hevmpc.dp.reference import dp_reference

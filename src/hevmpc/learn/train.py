@@ -290,13 +290,14 @@ def mode_output(loss: str) -> str:
 
 def write_full_policy(folder: Path, settings: TrainConfig, networks: FullNetworks) -> None:
     """A full-operation policy folder: the split network's, with the mode network in ``mode/``."""
-    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY, SPLIT_TARGET
+    from hevmpc.policies.neural_full import MODE_DIR, MODE_OUTPUT_KEY, MODE_SOC_GAIN_KEY, SPLIT_TARGET
 
     output = mode_output(settings.training.mode_loss)
     extra = {
         "operation": "full",
         "mode_network": MODE_DIR,
         MODE_OUTPUT_KEY: output,
+        MODE_SOC_GAIN_KEY: settings.training.mode_soc_gain,
         "mode_test_agreement": networks.agreement,
         "split_target": SPLIT_TARGET,
     }

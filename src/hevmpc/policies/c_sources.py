@@ -238,7 +238,8 @@ def distance_text(policy: NeuralPolicy) -> str:
 
 def dnn_full_data_text(policy: FullNeuralPolicy, horizon: int) -> str:
     """``pil_dnn_full_data.h``: both networks' feature offsets, input bounds and engine-time
-    clamps, the split's distance guard, the mode's thresholds, the break-even idle, the torque grid."""
+    clamps, the split's distance guard, the mode's thresholds and SOC gain, the break-even idle,
+    the torque grid."""
     from hevmpc.policies.neural_full import ENGINE_TORQUE_POINTS
 
     split = policy.split
@@ -247,6 +248,7 @@ def dnn_full_data_text(policy: FullNeuralPolicy, horizon: int) -> str:
     lo, hi = split.input_bounds
     mode_lo, mode_hi = policy.mode_input_bounds
     clamps = policy.engine_time_clamps
+    soc_index, soc_reference, soc_scale = policy.mode_soc_feedback
     if ENGINE_TORQUE_POINTS > MAX_POINTS:
         raise ValueError(f"{ENGINE_TORQUE_POINTS} engine torques: the C port takes at most {MAX_POINTS}")
 
@@ -280,6 +282,10 @@ def dnn_full_data_text(policy: FullNeuralPolicy, horizon: int) -> str:
 #define PIL_DNN_FULL_SAMPLE_TIME_S {c_double(policy.vehicle.sample_time_s)}
 #define PIL_DNN_FULL_TORQUE_TARGET {int(policy.split_on_engine_torque)}
 #define PIL_DNN_FULL_POINTS {ENGINE_TORQUE_POINTS}
+/* the mode network reads its SOC as REFERENCE + SCALE x (SOC - REFERENCE) (index -1: as it is) */
+#define PIL_DNN_MODE_SOC_INDEX {soc_index}
+#define PIL_DNN_MODE_SOC_REFERENCE {c_double(soc_reference)}
+#define PIL_DNN_MODE_SOC_SCALE {c_double(soc_scale)}
 
 static const int pil_dnn_feature_offset[{len(offsets)}] = {{{", ".join(map(str, offsets))}}};
 static const int pil_dnn_mode_feature_offset[{len(mode_offsets)}] = {{{", ".join(map(str, mode_offsets))}}};

@@ -14,7 +14,8 @@ request would cost is visible):
   then probabilities, compared as their logits): a stopped engine is asked on when its first
   output's score is at least ``start_at``, a running one off below ``stop_below``
   (``ModeThresholds``: ``policy.json``'s ``mode_thresholds``, which a DAgger training calibrates in
-  closed loop; else ``START_AT``, ``STOP_BELOW``);
+  closed loop; else ``START_AT``, ``STOP_BELOW``); with a ``mode_soc_gain`` k it reads the SOC
+  as soc_ref + (1 + k) (SOC - soc_ref) (off by default; it holds the charge tighter at some fuel);
 - the *split* network (the folder itself, a ``NeuralPolicy``) is trained on the engine-on samples
   only and gives the engine torque (u = Te / Td: u itself is unbounded where Td is small and the
   engine charges). The engine-on time input is clamped into its training range.
@@ -81,6 +82,13 @@ MODE_OUTPUT_KEY = "mode_output"
 """``policy.json``'s entry of what the mode network gives: ``score`` (least squares; none named:
 the same) or ``logit`` (trained on the cross-entropy)."""
 MODE_OUTPUTS = ("score", "logit")
+MODE_SOC_GAIN_KEY = "mode_soc_gain"
+"""``policy.json``'s SOC gain k on the mode network's input (absent: 0, none): the network reads
+soc_ref + (1 + k) (SOC - soc_ref) for the SOC (``battery.soc_reference``), so it answers a
+deviation as the NMPC would answer one 1 + k times larger and holds the charge tighter at some
+fuel; the split network, the guards' plant and the safety layer see the true SOC
+(``[training] mode_soc_gain``; docs/learn.md, "Where the last J1711 miss comes from")."""
+SOC_FEATURE = "soc"
 MODE_THRESHOLDS_KEY = "mode_thresholds"
 """``policy.json``'s entry of the mode thresholds a training chose (``start_at``, ``stop_below``)."""
 START_AT = 0.7
@@ -171,8 +179,10 @@ class FullNeuralPolicy(Policy):
         ood: str | None = None,
         backend: str | None = None,
         mode_thresholds: ModeThresholds | None = None,
+        mode_soc_gain: float | None = None,
     ) -> None:
-        """``mode_thresholds`` replaces the policy's own (a calibration's candidates)."""
+        """``mode_thresholds`` replaces the policy's own (a calibration's candidates), as
+        ``mode_soc_gain`` does its ``MODE_SOC_GAIN_KEY``."""
         super().__init__(vehicle)
         if vehicle.params.operation.mode != "full":
             raise InputError(
@@ -211,6 +221,9 @@ class FullNeuralPolicy(Policy):
         self._torque_target = self.split.network.info.get("split_target") == SPLIT_TARGET
         self._split_time = self._time_clamp(self.split.network)
         self._mode_time = self._time_clamp(self.mode)
+        self.mode_soc_gain = self._soc_gain(mode_soc_gain)
+        """The SOC gain on the mode network's input (``MODE_SOC_GAIN_KEY``; 0: none)."""
+        self._mode_soc = self._soc_feedback()
         self._build_backend(backend)
         self.reset()
 
@@ -233,6 +246,31 @@ class FullNeuralPolicy(Policy):
             return -1, 0.0, 0.0
         i = network.features.index(ENGINE_TIME_FEATURE)
         return i, float(network.input_ranges[i, 0]), float(network.input_ranges[i, 1])
+
+    def _soc_gain(self, given: float | None) -> float:
+        """``given``, else the policy's ``MODE_SOC_GAIN_KEY`` (absent: 0); a number of at least 0."""
+        value: object = self.split.network.info.get(MODE_SOC_GAIN_KEY, 0.0) if given is None else given
+        where = f"{self.policy_dir}: policy.json {MODE_SOC_GAIN_KEY}" if given is None else "mode_soc_gain"
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise InputError(f"{where} {value!r}: a number of at least 0")
+        if value < 0.0:
+            raise InputError(f"{where} {value!r}: a number of at least 0")
+        return float(value)
+
+    def _soc_feedback(self) -> tuple[int, float, float]:
+        """(index, reference, scale) of the mode network's SOC input as it reads it:
+        reference + scale x (SOC - reference) with scale 1 + gain (index -1: no gain or no SOC
+        input)."""
+        if self.mode_soc_gain == 0.0 or SOC_FEATURE not in self.mode.features:
+            return -1, 0.0, 1.0
+        reference = float(self.vehicle.params.battery.soc_reference)
+        return self.mode.features.index(SOC_FEATURE), reference, 1.0 + self.mode_soc_gain
+
+    @property
+    def mode_soc_feedback(self) -> tuple[int, float, float]:
+        """(index, reference, scale): the mode network reads reference + scale x (SOC -
+        reference) at feature ``index`` (-1: as it is); before its guard, as the C port."""
+        return self._mode_soc
 
     @property
     def mode_input_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -347,12 +385,16 @@ class FullNeuralPolicy(Policy):
         return Decision(self._safe_split(u, obs), engine_on=True)
 
     def _features(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
-        """The split network's and the mode network's inputs, the engine-on time clamped."""
+        """The split network's and the mode network's inputs, the engine-on time clamped, the mode's
+        SOC as its gain reads it."""
         x = self.split.features(obs, self.split._x)
         xm = self._mode_features(obs, self._mode_x)
         for vec, (i, lo, hi) in ((x, self._split_time), (xm, self._mode_time)):
             if i >= 0:
                 vec[i] = min(max(vec[i], lo), hi)
+        i, reference, scale = self._mode_soc
+        if i >= 0:
+            xm[i] = reference + scale * (xm[i] - reference)
         return x, xm
 
     def _compiled_outcome(self, obs: Observation, result: int) -> Decision:
@@ -409,6 +451,7 @@ class FullNeuralPolicy(Policy):
                 "start_at": self.thresholds.start_at,
                 "stop_below": self.thresholds.stop_below,
                 "braking_idle_share": self.thresholds.braking_idle_share,
+                "soc_gain": self.mode_soc_gain,
             },
             "out_of_range_fallbacks": self.fallbacks,
             "mode_overrides": self.mode_overrides,

@@ -127,6 +127,11 @@ void pil_controller_step(const pil_obs *obs, pil_decision *decision)
              PIL_DNN_TIME_HIGH, x);
     features(obs, pil_dnn_mode_feature_offset, PIL_DNN_MODE_N_FEATURES, PIL_DNN_MODE_TIME_INDEX,
              PIL_DNN_MODE_TIME_LOW, PIL_DNN_MODE_TIME_HIGH, xm);
+#if PIL_DNN_MODE_SOC_INDEX >= 0
+    /* the mode network's SOC gain: it reads a deviation from the reference 1 + gain times larger */
+    xm[PIL_DNN_MODE_SOC_INDEX] = PIL_DNN_MODE_SOC_REFERENCE +
+                                 PIL_DNN_MODE_SOC_SCALE * (xm[PIL_DNN_MODE_SOC_INDEX] - PIL_DNN_MODE_SOC_REFERENCE);
+#endif
     /* each network's guard where its output is used: the mode's on every traction step, the
      * split's (trained on engine-on samples only) only when the engine is on */
     if (!inside(xm, pil_dnn_mode_lower, pil_dnn_mode_upper, PIL_DNN_MODE_N_FEATURES)) {
