@@ -211,6 +211,18 @@ def test_a_soc_gain_makes_the_mode_network_read_a_larger_deviation(tmp_path, ful
             FullNeuralPolicy(full, folder)
     with pytest.raises(InputError, match=r"mode_soc_gain -0\.5"):
         FullNeuralPolicy(full, folder, mode_soc_gain=-0.5)
+    # a mode network that reads no SOC cannot take a gain on it
+    (folder / "policy.json").write_text(json.dumps({**meta, MODE_SOC_GAIN_KEY: 1.0}))
+    names = [n for n in default_features(HORIZON, full=True) if n != "soc"]
+    shutil.rmtree(folder / MODE_DIR)
+    (folder / MODE_DIR).mkdir()
+    no_soc = random_network(
+        names, HORIZON, (8,), np.full((len(names), 2), [-1e4, 1e4]), np.random.default_rng(0)
+    )
+    no_soc.save(folder / MODE_DIR)
+    with pytest.raises(InputError, match="reads no SOC"):
+        FullNeuralPolicy(full, folder)
+    assert FullNeuralPolicy(full, folder, mode_soc_gain=0.0).mode_soc_feedback[0] == -1
 
 
 def test_paper_policies_stay_paper(tmp_path, full):

@@ -251,18 +251,22 @@ class FullNeuralPolicy(Policy):
         """``given``, else the policy's ``MODE_SOC_GAIN_KEY`` (absent: 0); a number of at least 0."""
         value: object = self.split.network.info.get(MODE_SOC_GAIN_KEY, 0.0) if given is None else given
         where = f"{self.policy_dir}: policy.json {MODE_SOC_GAIN_KEY}" if given is None else "mode_soc_gain"
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise InputError(f"{where} {value!r}: a number of at least 0")
-        if value < 0.0:
-            raise InputError(f"{where} {value!r}: a number of at least 0")
+        bad = InputError(f"{where} {value!r}: a number of at least 0")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad
+        if not math.isfinite(value) or value < 0.0:
+            raise bad
         return float(value)
 
     def _soc_feedback(self) -> tuple[int, float, float]:
         """(index, reference, scale) of the mode network's SOC input as it reads it:
-        reference + scale x (SOC - reference) with scale 1 + gain (index -1: no gain or no SOC
-        input)."""
-        if self.mode_soc_gain == 0.0 or SOC_FEATURE not in self.mode.features:
+        reference + scale x (SOC - reference) with scale 1 + gain (index -1: no gain)."""
+        if self.mode_soc_gain == 0.0:
             return -1, 0.0, 1.0
+        if SOC_FEATURE not in self.mode.features:
+            raise InputError(
+                f"{self.policy_dir}: mode_soc_gain {self.mode_soc_gain:g}: its mode network reads no SOC"
+            )
         reference = float(self.vehicle.params.battery.soc_reference)
         return self.mode.features.index(SOC_FEATURE), reference, 1.0 + self.mode_soc_gain
 
