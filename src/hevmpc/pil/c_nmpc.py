@@ -269,6 +269,8 @@ def nmpc_full_data_text(policy: NmpcPolicy) -> str:
     vehicle, model, lambda and ``[full]`` settings), lambda(SOC), the integral feedback's gain and
     bound, and the battery polynomials of the screening."""
     problem, f = policy.problem, policy.settings.full
+    if f.search != "screened":
+        raise ValueError(f'[full] search = "{f.search}": the C port screens the schedules ("screened")')
     lam = problem.equivalence_factor
     search = ScheduleSearch(policy.vehicle, problem.model, lam, f.engine_torque_points, f.switches)
     battery = _battery_polynomials(policy)

@@ -174,20 +174,26 @@ class NmpcPolicy(Policy):
         if solver is None and self.problem.full:
             solver = self.settings.full.solver
         self.solver = NmpcSolver(self.problem, self.settings, solver)
-        self._search = (
-            ScheduleSearch(
-                vehicle,
-                self.problem.model,
-                lam,
-                self.settings.full.engine_torque_points,
-                self.settings.full.switches,
-            )
-            if self.problem.full
-            else None
-        )
+        self._search = self._schedule_search(vehicle) if self.problem.full else None
         self._rule = RulePolicy(vehicle)
         self._tol = self.settings.acceptance_tolerance
         self.reset()
+
+    def _schedule_search(self, vehicle: Vehicle) -> ScheduleSearch:
+        """Full operation: the engine-state search of ``[full] search``."""
+        f = self.settings.full
+        if f.search == "bonmin":
+            from hevmpc.policies.nmpc_minlp import MinlpScheduleSearch
+
+            return MinlpScheduleSearch(
+                vehicle,
+                self.problem,
+                f.engine_torque_points,
+                self.settings.min_split_interval,
+                f.bonmin_resolves,
+            )
+        lam = self.problem.equivalence_factor
+        return ScheduleSearch(vehicle, self.problem.model, lam, f.engine_torque_points, f.switches)
 
     @property
     def horizon(self) -> int:
@@ -211,6 +217,8 @@ class NmpcPolicy(Policy):
         self.fallback_reasons: Counter[str] = Counter()
         """Fallback steps of the current drive, by reason."""
         self.solver.rescues.clear()
+        if self._search is not None:
+            self._search.reset()
         self.last_step: NmpcStep | None = None
 
     def decide(self, obs: Observation) -> Decision:

@@ -139,6 +139,9 @@ class ScheduleSearch:
         self.idle_fuel_g = float(model.fuel_rate_gps(0.0, idle)) * self.dt
         """Fuel of one idling step by the prediction model (an engine on while braking), g."""
 
+    def reset(self) -> None:
+        """A new drive (the screening keeps nothing across steps)."""
+
     def hold_steps(self, engine_on_time_s: float) -> int:
         """Steps a running engine must still run before it may stop (0: off, or free to stop)."""
         if engine_on_time_s <= 0.0 or self.plant.may_stop(engine_on_time_s):

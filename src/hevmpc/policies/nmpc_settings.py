@@ -109,6 +109,15 @@ class FullOperationSettings(_Frozen):
 
     solver: SolverName
     """The solver in full operation (several NLPs a step: the compiled SQP by default)."""
+    search: Literal["screened", "bonmin"]
+    """How the engine-state schedule is found: ``screened`` (the schedules with at most
+    ``switches`` switches, screened on the maps, the NLP on the ``candidates`` cheapest:
+    ``nmpc_full.ScheduleSearch``) or ``bonmin`` (one mixed-integer NLP over the horizon, any
+    number of switches: ``nmpc_minlp.MinlpScheduleSearch``; Python only, the C port screens)."""
+    bonmin_resolves: int = Field(ge=0)
+    """``search = "bonmin"``: random restarts of each branch-and-bound node's NLP (bonmin's
+    num_resolve_at_root and _at_node). Its relaxation is nonconvex: without restarts a node's local
+    optimum prunes branches that hold the optimum."""
     candidates: int = Field(ge=0)
     """NLPs solved per step: the cheapest schedules by the screening (0: every schedule, the
     exact enumeration)."""
