@@ -18,7 +18,7 @@ from hevmpc.pil.c_nmpc import nmpc_full_data_text, python_nmpc
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.nmpc import NmpcPolicy
 from hevmpc.policies.nmpc_full import Schedule, admissible_starts
-from hevmpc.policies.nmpc_minlp import MinlpScheduleSearch
+from hevmpc.policies.nmpc_minlp import MinlpScheduleSearch, dwell_sum_up_rounding
 from hevmpc.policies.nmpc_problem import StageData
 from hevmpc.sim.simulator import simulate
 from hevmpc.vehicle.registry import resolve_vehicle
@@ -89,10 +89,11 @@ def test_bonmins_schedule_costs_what_the_nlp_says_and_no_less_than_brute_force()
     assert found_best >= 0.75 * len(checked), checked
 
 
-def test_bonmin_in_closed_loop_is_admissible_and_above_the_dp(urban):
+@pytest.mark.parametrize("search", ["bonmin", "relaxed"])
+def test_closed_loop_is_admissible_and_above_the_dp(urban, search):
     full = resolve_vehicle("full")
     policy = NmpcPolicy(
-        full, HORIZON, equivalence_factor=vehicle_lambda(full), settings=with_full(search="bonmin")
+        full, HORIZON, equivalence_factor=vehicle_lambda(full), settings=with_full(search=search)
     )
     t = simulate(urban, policy, soc0=0.6)
     s = t.summary()
@@ -109,3 +110,26 @@ def test_the_c_port_refuses_the_mixed_integer_search():
     policy = python_nmpc(full, with_full(search="bonmin"), vehicle_lambda(full))
     with pytest.raises(ValueError, match='search = "bonmin": the C port screens'):
         nmpc_full_data_text(policy)
+
+
+def test_sum_up_rounding_keeps_the_relaxed_sum_and_the_plants_rules():
+    moving = np.ones(8, dtype=bool)
+    none = np.zeros(8)
+    # the rounded sum follows the relaxed one within half a step
+    half = np.full(8, 0.5)
+    got = dwell_sum_up_rounding(half, none, moving, 1, False, 0)
+    assert np.all(np.abs(np.cumsum(half) - np.cumsum(got)) <= 0.5 + 1e-12)
+    # a start runs the minimum on-time, a running engine its owed steps, a must-run step runs
+    assert dwell_sum_up_rounding(np.array([1.0] + [0.0] * 7), none, moving, 3, False, 0).tolist() == [
+        True, True, True, False, False, False, False, False
+    ]  # fmt: skip
+    assert dwell_sum_up_rounding(np.zeros(8), none, moving, 3, True, 2)[:3].tolist() == [True, True, False]
+    must = none.copy()
+    must[5] = 1.0
+    got = dwell_sum_up_rounding(np.zeros(8), must, moving, 1, False, 0)
+    assert got.tolist() == [False] * 5 + [True] + [False] * 2
+    # a stop of the car stops the engine
+    stop = moving.copy()
+    stop[2] = False
+    got = dwell_sum_up_rounding(np.ones(8), none, stop, 3, True, 3)
+    assert not got[2] and got[[0, 1, 3]].all()

@@ -182,7 +182,7 @@ class NmpcPolicy(Policy):
     def _schedule_search(self, vehicle: Vehicle) -> ScheduleSearch:
         """Full operation: the engine-state search of ``[full] search``."""
         f = self.settings.full
-        if f.search == "bonmin":
+        if f.search != "screened":
             from hevmpc.policies.nmpc_minlp import MinlpScheduleSearch
 
             return MinlpScheduleSearch(
@@ -191,6 +191,7 @@ class NmpcPolicy(Policy):
                 f.engine_torque_points,
                 self.settings.min_split_interval,
                 f.bonmin_resolves,
+                f.search,
             )
         lam = self.problem.equivalence_factor
         return ScheduleSearch(vehicle, self.problem.model, lam, f.engine_torque_points, f.switches)

@@ -1,4 +1,5 @@
-"""The full-operation NMPC's engine-state schedule by a mixed-integer NLP (``[full] search = "bonmin"``).
+"""The full-operation NMPC's engine-state schedule by one mixed-integer NLP a step
+(``[full] search = "bonmin"``), or by its relaxation and sum-up rounding (``"relaxed"``).
 
 The default search (``nmpc_full.ScheduleSearch``) enumerates the schedules with at most one
 switch and screens them on the maps. This one poses the whole horizon as one mixed-integer NLP
@@ -15,7 +16,10 @@ start, acceptance, fallbacks): the search differs, nothing else. Where bonmin fa
 where a random restart point makes the model NaN) or its schedule is not the plant's, the step
 takes the screened search's schedules, counted in ``rescues``.
 
-It is an alternative measured against the screened enumeration (docs/nmpc.md, "Full operation"),
+``relaxed`` solves the same NLP with e_k in [0, 1] by IPOPT and rounds it step by step
+(``dwell_sum_up_rounding``: the sum-up rounding of Sager et al. with the plant's dwell rules).
+
+Both are alternatives measured against the screened enumeration (docs/nmpc.md, "Full operation"),
 Python only: the C generation and the PIL port the screened search.
 """
 
@@ -27,10 +31,11 @@ import sys
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
+from numpy.typing import NDArray
 
 from hevmpc.policies.base import Observation
 from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch, admissible_starts
@@ -67,7 +72,8 @@ _DRIVE_TORQUE, _MOTOR_ONLY, _DRIVING, _MOVING, _BRAKING = (
 
 
 class MinlpScheduleSearch(ScheduleSearch):
-    """The engine-state schedule of one step by bonmin (module docstring)."""
+    """The engine-state schedule of one step by bonmin, or by the relaxation and its rounding
+    (module docstring)."""
 
     def __init__(
         self,
@@ -76,8 +82,10 @@ class MinlpScheduleSearch(ScheduleSearch):
         engine_torque_points: int,
         min_interval: float,
         resolves: int,
+        method: Literal["bonmin", "relaxed"] = "bonmin",
     ) -> None:
         super().__init__(vehicle, problem.model, problem.equivalence_factor, engine_torque_points)
+        self.method = method
         self.problem = problem
         self.min_interval = min_interval
         self.resolves = resolves
@@ -146,15 +154,14 @@ class MinlpScheduleSearch(ScheduleSearch):
         layout["s"] = slice(3 * n + 1, 4 * n + 1)
         nlp_p = ca.vertcat(ca.vec(params), u_lo, u_hi, on_before, offset)
         nlp = {"x": x, "p": nlp_p, "f": cost, "g": ca.vertcat(*g)}
-        discrete = [False] * (2 * n + 1) + [True] * n + [False] * n
-        options: dict[str, Any] = {
-            "discrete": discrete,
-            "expand": True,
-            "print_time": False,
-            "bonmin": BONMIN_OPTIONS
-            | {"num_resolve_at_root": self.resolves, "num_resolve_at_node": self.resolves},
-        }
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        options: dict[str, Any] = {"expand": True, "print_time": False}
+        if self.method == "relaxed":
+            options["ipopt"] = {"print_level": 0, "sb": "yes"}
+            return ca.nlpsol("nmpc_relaxed", "ipopt", nlp, options), layout
+        options["discrete"] = [False] * (2 * n + 1) + [True] * n + [False] * n
+        resolves = {"num_resolve_at_root": self.resolves, "num_resolve_at_node": self.resolves}
+        options["bonmin"] = BONMIN_OPTIONS | resolves
         return ca.nlpsol("nmpc_minlp", "bonmin", nlp, options), layout
 
     def schedules(self, obs: Observation, lambda_offset_g: float = 0.0) -> list[Schedule]:
@@ -196,13 +203,16 @@ class MinlpScheduleSearch(ScheduleSearch):
             with _quiet():
                 result = self._solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         except RuntimeError:  # bonmin throws where a restart point's model evaluates to NaN
-            return self._rescue(obs, lambda_offset_g, "bonmin-error")
+            return self._rescue(obs, lambda_offset_g, f"{self.method}-error")
         stats = self._solver.stats()
         if not stats["success"]:
             return self._rescue(obs, lambda_offset_g, str(stats["return_status"]))
         x = np.asarray(result["x"], dtype=float).ravel()
         self._x0 = x
-        eff = (x[lay["e"]] > 0.5) & moving
+        if self.method == "relaxed":
+            eff = dwell_sum_up_rounding(x[lay["e"]], e_lo, moving, self.min_on_steps, on_now, hold)
+        else:
+            eff = (x[lay["e"]] > 0.5) & moving
         starts = admissible_starts(eff, on_now, hold, self.min_on_steps, moving, driving, off_ok)
         if starts is None:
             return self._rescue(obs, lambda_offset_g, "inadmissible")
@@ -238,3 +248,33 @@ class MinlpScheduleSearch(ScheduleSearch):
             x[lay["soc"]] = np.concatenate([[soc], v[2:], v[-1:]])
         x[lay["e"]] = np.clip(np.round(x[lay["e"]]), e_lo, e_hi)
         return x
+
+
+def dwell_sum_up_rounding(
+    relaxed: FloatArray,
+    must_run: FloatArray,
+    moving: NDArray[np.bool_],
+    min_on_steps: int,
+    on_now: bool,
+    hold_steps: int,
+) -> NDArray[np.bool_]:
+    """Sum-up rounding of a relaxed engine state with the plant's dwell rules: step by step the
+    engine runs where the relaxed state's sum so far exceeds the rounded one's by half a step, or
+    where it must (``must_run``: the motor alone cannot drive), or where a running engine owes its
+    minimum on-time; off at standstill (a stop stops it)."""
+    out = np.zeros(relaxed.shape[0], dtype=bool)
+    on, ran = on_now, (min_on_steps - hold_steps) if on_now else 0
+    deficit = 0.0
+    for k in range(relaxed.shape[0]):
+        if not moving[k]:
+            on, ran = False, 0
+            continue
+        deficit += float(relaxed[k])
+        run = deficit >= 0.5 or must_run[k] >= 1.0 or (on and ran < min_on_steps)
+        if run:
+            ran = ran + 1 if on else 1
+            deficit -= 1.0
+        else:
+            ran = 0
+        on = out[k] = run
+    return out

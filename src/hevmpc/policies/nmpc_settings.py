@@ -109,11 +109,13 @@ class FullOperationSettings(_Frozen):
 
     solver: SolverName
     """The solver in full operation (several NLPs a step: the compiled SQP by default)."""
-    search: Literal["screened", "bonmin"]
+    search: Literal["screened", "bonmin", "relaxed"]
     """How the engine-state schedule is found: ``screened`` (the schedules with at most
     ``switches`` switches, screened on the maps, the NLP on the ``candidates`` cheapest:
-    ``nmpc_full.ScheduleSearch``) or ``bonmin`` (one mixed-integer NLP over the horizon, any
-    number of switches: ``nmpc_minlp.MinlpScheduleSearch``; Python only, the C port screens)."""
+    ``nmpc_full.ScheduleSearch``), ``bonmin`` (one mixed-integer NLP over the horizon, any
+    number of switches: ``nmpc_minlp.MinlpScheduleSearch``) or ``relaxed`` (the same NLP with
+    the engine state relaxed to [0, 1] by IPOPT, then sum-up rounding with the dwell rules).
+    The last two are Python only: the C port screens."""
     bonmin_resolves: int = Field(ge=0)
     """``search = "bonmin"``: random restarts of each branch-and-bound node's NLP (bonmin's
     num_resolve_at_root and _at_node). Its relaxation is nonconvex: without restarts a node's local
