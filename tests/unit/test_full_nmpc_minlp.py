@@ -17,7 +17,7 @@ from hevmpc.dp.study import vehicle_lambda
 from hevmpc.pil.c_nmpc import nmpc_full_data_text, python_nmpc
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.nmpc import NmpcPolicy
-from hevmpc.policies.nmpc_full import Schedule, admissible_starts
+from hevmpc.policies.nmpc_full import Schedule
 from hevmpc.policies.nmpc_minlp import MinlpScheduleSearch, dwell_sum_up_rounding
 from hevmpc.policies.nmpc_problem import StageData
 from hevmpc.sim.simulator import simulate
@@ -53,24 +53,13 @@ def test_bonmins_schedule_costs_what_the_nlp_says_and_no_less_than_brute_force()
         def decide(self, obs: Observation) -> Decision:
             step = reference.step(obs)
             if obs.moving and obs.step % 9 == 0:
-                pv = obs.preview
-                moving = pv.moving.astype(bool)
-                driving = moving & (pv.demand_torque_nm > 0)
-                off_ok, _ = search.motor_alone(obs)
-                on_now = obs.engine_on_time_s > 0.0
-                hold = search.hold_steps(obs.engine_on_time_s)
+                rules = search.rules(obs)
                 (found,) = search.schedules(obs)
-                assert (
-                    admissible_starts(
-                        found.engine_on, on_now, hold, search.min_on_steps, moving, driving, off_ok
-                    )
-                    == found.starts
-                )
+                assert rules.starts(found.engine_on) == found.starts
                 best = np.inf
                 for bits in itertools.product([False, True], repeat=HORIZON):
-                    eff = np.array(bits) & moving
-                    min_on = search.min_on_steps
-                    starts = admissible_starts(eff, on_now, hold, min_on, moving, driving, off_ok)
+                    eff = np.array(bits) & rules.moving
+                    starts = rules.starts(eff)
                     if starts is not None:
                         best = min(best, cost(obs, eff, starts))
                 own = cost(obs, found.engine_on, found.starts)

@@ -44,7 +44,7 @@ from hevmpc.errors import InputError
 from hevmpc.interrupts import signals_deferred
 from hevmpc.policies.base import Decision, Observation, Policy
 from hevmpc.policies.equivalence import EquivalenceFactor
-from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch, admissible_starts
+from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch
 from hevmpc.policies.nmpc_problem import FloatArray, NmpcProblem, StageData
 from hevmpc.policies.nmpc_settings import NmpcSettings, SolverName, default_nmpc_settings
 from hevmpc.policies.nmpc_solver import Guess, NmpcSolution, NmpcSolver
@@ -349,16 +349,9 @@ class NmpcPolicy(Policy):
         n = self.problem.horizon
         if self._plan is not None and self._schedule is not None and math.isfinite(obs.soc):
             shifted = np.concatenate([self._schedule[1:], np.zeros(1, dtype=bool)])
-            pv = obs.preview
-            moving = pv.moving.astype(bool)
-            driving = moving & (pv.demand_torque_nm > 0)
-            off_ok, _ = search.motor_alone(obs)
-            on_now = obs.engine_on_time_s > 0.0
-            hold = search.hold_steps(obs.engine_on_time_s)
-            eff = shifted & moving
-            admissible = admissible_starts(eff, on_now, hold, search.min_on_steps, moving, driving, off_ok)
-            if admissible is not None:
-                stage = StageData.for_schedule(pv, n, self.settings.min_split_interval, eff)
+            eff = shifted & obs.preview.moving.astype(bool)
+            if search.rules(obs).starts(eff) is not None:
+                stage = StageData.for_schedule(obs.preview, n, self.settings.min_split_interval, eff)
                 plan_u = self._shifted_plan(obs.soc, stage) if stage.finite else None
                 if plan_u is not None:
                     self._age_plan()

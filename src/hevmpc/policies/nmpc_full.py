@@ -48,6 +48,30 @@ class Schedule:
     """The screening's estimate of its cost (fuel + lambda dSOC + starts), g."""
 
 
+@dataclass(frozen=True)
+class StepRules:
+    """What the plant allows over the preview from one observation (``ScheduleSearch.rules``)."""
+
+    moving: BoolArray
+    driving: BoolArray
+    """Traction steps (moving, positive demand)."""
+    off_ok: BoolArray
+    """Traction steps the motor alone can drive."""
+    off_power_w: FloatArray
+    """The battery power the motor alone draws on each step, W."""
+    on_now: bool
+    """The engine runs before step 0."""
+    hold_steps: int
+    """Steps a running engine must still run."""
+    min_on_steps: int
+
+    def starts(self, eff: BoolArray) -> int | None:
+        """The starts of the effective schedule ``eff``, or None if the plant would refuse it."""
+        return admissible_starts(
+            eff, self.on_now, self.hold_steps, self.min_on_steps, self.moving, self.driving, self.off_ok
+        )
+
+
 def effective_schedules(
     on_now: bool,
     hold_steps: int,
@@ -154,14 +178,13 @@ class ScheduleSearch:
         ``lambda_offset_g``, as the NLP prices the battery)."""
         pv = obs.preview
         td = pv.demand_torque_nm
-        moving = pv.moving.astype(bool)
-        driving = moving & (td > 0)
+        rules = self.rules(obs)
+        driving = rules.driving
         soc = obs.soc
         v = self.vehicle
         p_lo, p_hi = self.plant.power_bounds_w(soc)
         lam = float(self.lam(soc)) + lambda_offset_g
-        off_ok, off_power = self.motor_alone(obs)
-        c_off = np.where(off_ok, lam * (self._soc_next(soc, off_power) - soc), np.inf)
+        c_off = np.where(rules.off_ok, lam * (self._soc_next(soc, rules.off_power_w) - soc), np.inf)
         # the engine on at a grid of engine torques
         te_lo = np.maximum(0.0, td - pv.motor_max_torque_nm)
         te_hi = np.maximum(np.minimum(pv.engine_max_torque_nm, td + pv.motor_max_generator_torque_nm), te_lo)
@@ -175,18 +198,36 @@ class ScheduleSearch:
         c_on = np.where(driving, cost.min(axis=1), 0.0)  # idling while braking: outside_cost_g
         c_off = np.where(driving, c_off, 0.0)
 
-        on_now = obs.engine_on_time_s > 0.0
-        hold = self.hold_steps(obs.engine_on_time_s)
         out = []
         for eff, starts in effective_schedules(
-            on_now, hold, self.min_on_steps, moving, driving, off_ok, self.switches
+            rules.on_now,
+            rules.hold_steps,
+            self.min_on_steps,
+            rules.moving,
+            driving,
+            rules.off_ok,
+            self.switches,
         ):
-            idle_steps = int(np.count_nonzero(eff & moving & ~driving))
+            idle_steps = int(np.count_nonzero(eff & rules.moving & ~driving))
             screen = float(np.where(eff, c_on, c_off).sum()) + self._outside_g(starts, idle_steps)
             if math.isfinite(screen):
                 out.append(Schedule(eff, starts, idle_steps, screen))
         out.sort(key=lambda s: s.screen_cost_g)
         return out
+
+    def rules(self, obs: Observation) -> StepRules:
+        """The plant's rules over the preview of ``obs``."""
+        moving = obs.preview.moving.astype(bool)
+        off_ok, off_power = self.motor_alone(obs)
+        return StepRules(
+            moving,
+            moving & (obs.preview.demand_torque_nm > 0),
+            off_ok,
+            off_power,
+            obs.engine_on_time_s > 0.0,
+            self.hold_steps(obs.engine_on_time_s),
+            self.min_on_steps,
+        )
 
     def motor_alone(self, obs: Observation) -> tuple[BoolArray, FloatArray]:
         """Per step of the preview: whether the motor alone can drive it (traction steps within its

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hevmpc.policies.base import Observation
-from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch, admissible_starts
+from hevmpc.policies.nmpc_full import Schedule, ScheduleSearch
 from hevmpc.policies.nmpc_problem import STAGE_PARAMETERS, FloatArray, NmpcProblem, StageData
 from hevmpc.vehicle.vehicle import Vehicle
 
@@ -165,22 +165,16 @@ class MinlpScheduleSearch(ScheduleSearch):
         return ca.nlpsol("nmpc_minlp", "bonmin", nlp, options), layout
 
     def schedules(self, obs: Observation, lambda_offset_g: float = 0.0) -> list[Schedule]:
-        """bonmin's schedule from ``obs`` as the only candidate ([] if it finds none the plant
-        admits)."""
+        """bonmin's (or the rounded relaxation's) schedule from ``obs`` as the only candidate; the
+        screened search's where it finds none the plant admits."""
         n, pv = self._n, obs.preview
         on_all = StageData.for_schedule(pv, n, self.min_interval, np.ones(n, dtype=bool), lambda_offset_g)
-        td = pv.demand_torque_nm
-        moving = pv.moving.astype(bool)
-        driving = moving & (td > 0)
-        off_ok, _ = self.motor_alone(obs)
-        on_now = obs.engine_on_time_s > 0.0
-        hold = self.hold_steps(obs.engine_on_time_s)
-        e_lo = np.where(driving & ~off_ok, 1.0, 0.0)
+        rules = self.rules(obs)
+        moving, driving, hold = rules.moving, rules.driving, rules.hold_steps
+        e_lo = np.where(driving & ~rules.off_ok, 1.0, 0.0)
         e_hi = np.where(moving, 1.0, 0.0)
         run = np.cumprod(moving)  # the steps before the car's first stop
         e_lo[: min(hold, n)] = np.maximum(e_lo[: min(hold, n)], run[: min(hold, n)])
-        if np.any(e_lo > e_hi):
-            return []
         p, lay = self.problem, self._layout
         soc_floor = p.soc_lower + p.soc_bounds.lower_backoff
         lbx = np.zeros(4 * n + 1)
@@ -196,7 +190,7 @@ class MinlpScheduleSearch(ScheduleSearch):
                 on_all.parameters.ravel(order="F"),
                 np.where(driving, on_all.u_lower, 0.0),
                 np.where(driving, on_all.u_upper, 1.0),
-                [1.0 if on_now else 0.0, lambda_offset_g],
+                [1.0 if rules.on_now else 0.0, lambda_offset_g],
             ]
         )
         try:
@@ -210,10 +204,10 @@ class MinlpScheduleSearch(ScheduleSearch):
         x = np.asarray(result["x"], dtype=float).ravel()
         self._x0 = x
         if self.method == "relaxed":
-            eff = dwell_sum_up_rounding(x[lay["e"]], e_lo, moving, self.min_on_steps, on_now, hold)
+            eff = dwell_sum_up_rounding(x[lay["e"]], e_lo, moving, self.min_on_steps, rules.on_now, hold)
         else:
             eff = (x[lay["e"]] > 0.5) & moving
-        starts = admissible_starts(eff, on_now, hold, self.min_on_steps, moving, driving, off_ok)
+        starts = rules.starts(eff)
         if starts is None:
             return self._rescue(obs, lambda_offset_g, "inadmissible")
         idle_steps = int(np.count_nonzero(eff & ~driving))
